@@ -1,0 +1,98 @@
+"""``teleop``: the command-line entry point (sim, report, compare, bench)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+
+
+def _scenario(path):
+    from . import config
+    return config.load(path)
+
+
+def cmd_sim(args) -> int:
+    from . import report, sim
+    sc = _scenario(args.scenario)
+    out = Path(args.out or f"runs/{sc.run.name}-reference")
+    info = sim.run_reference(sc, out, progress=not args.quiet)
+    m = report.report(out, figs=not args.no_figures)
+    print(f"run directory: {out}")
+    print(f"{info['ticks']} ticks in {info['wall_time_s']:.2f} s wall "
+          f"({info['realtime_factor']:.1f}x real time)")
+    _print_metrics(m)
+    return 0
+
+
+def _print_metrics(m):
+    keys = ["pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
+            "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
+            "constraint_violation_max_mm", "contact_force_min_n", "contact_lost_ticks"]
+    for k in keys:
+        v = m.get(k)
+        print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
+    print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
+                                             for k, v in m["grad_angle_err_deg"].items()})
+    if m.get("partial"):
+        print(f"  PARTIAL RUN: {m.get('partial_reason')}")
+
+
+def cmd_report(args) -> int:
+    from . import report
+    m = report.report(args.run_dir, figs=not args.no_figures)
+    print(f"wrote {Path(args.run_dir) / 'metrics.json'}" + ("" if args.no_figures else " and figures/"))
+    _print_metrics(m)
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .compare import compare_runs
+    return compare_runs(args.run_a, args.run_b, args.atol)
+
+
+def cmd_bench(args) -> int:
+    if args.what == "compute":
+        from .bench_compute import main as bench_main
+        return bench_main(args)
+    print(f"unknown benchmark {args.what!r}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="teleop", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("sim", help="in-process reference run of a scenario")
+    s.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    s.add_argument("--out", help="run directory (default runs/<name>-reference)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--no-figures", action="store_true")
+    s.set_defaults(fn=cmd_sim)
+    r = sub.add_parser("report", help="metrics.json and figures from a run directory")
+    r.add_argument("run_dir")
+    r.add_argument("--no-figures", action="store_true")
+    r.set_defaults(fn=cmd_report)
+    c = sub.add_parser("compare", help="largest difference per signal between two runs")
+    c.add_argument("run_a")
+    c.add_argument("run_b")
+    c.add_argument("--atol", type=float, default=0.0)
+    c.set_defaults(fn=cmd_compare)
+    b = sub.add_parser("bench", help="benchmarks (compute: per-component cost per tick)")
+    b.add_argument("what", choices=["compute"])
+    b.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    b.add_argument("--repeat", type=int, default=3)
+    b.add_argument("--out", help="write bench_compute.json here")
+    b.set_defaults(fn=cmd_bench)
+    args = p.parse_args(argv)
+    from .config import ScenarioError
+    try:
+        return args.fn(args)
+    except (ScenarioError, FileNotFoundError, ValueError) as e:
+        print(f"teleop {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

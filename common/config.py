@@ -1,0 +1,302 @@
+"""Typed, frozen scenario configuration loaded from TOML.
+
+A scenario file is decoded straight into the ``msgspec.Struct`` classes below: unknown
+keys, wrong types, missing values and out-of-range numbers are rejected at load time with
+an error that names the key (``ScenarioError: slave.controller.K_ps: ... - at
+`$.slave.controller.K_ps```).  Once loaded the configuration is read-only.  Units are in
+the key names.  ``scenarios/paper.toml`` documents every key.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+Pos = Annotated[float, msgspec.Meta(gt=0.0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+Ticks = Annotated[int, msgspec.Meta(ge=0, le=100000)]
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed; the message names the offending key."""
+
+
+class _S(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+def _need(cond: bool, key: str, what: str):
+    if not cond:
+        raise ValueError(f"{key}: {what}")
+
+
+def _finite(vals, key):
+    _need(all(math.isfinite(v) for v in vals), key, "all entries must be finite")
+
+
+class Run(_S, kw_only=True):
+    name: str = "run"
+    period_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.1)] = 0.001
+    duration_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 10.0
+    record_every: Annotated[int, msgspec.Meta(ge=1)] = 1
+    flush_ticks: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 100
+
+    @property
+    def ticks(self) -> int:
+        return int(round(self.duration_s / self.period_s))
+
+
+class Arm(_S, kw_only=True):
+    lengths_m: list[Pos]
+    masses_kg: list[Pos]
+    com_fractions: list[Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]] | None = None
+    inertias_kgm2: list[NonNeg] | None = None
+    friction_nms: list[NonNeg] | None = None
+    gravity_mps2: NonNeg = 0.0
+
+    def __post_init__(self):
+        n = len(self.lengths_m)
+        _need(n >= 1, "lengths_m", "at least one link")
+        for k in ("masses_kg", "com_fractions", "inertias_kgm2", "friction_nms"):
+            v = getattr(self, k)
+            _need(v is None or len(v) == n, k, f"needs {n} entries (one per link), got {len(v) if v else 0}")
+
+    def build(self):
+        from .arm import PlanarArm
+        return PlanarArm(self.lengths_m, self.masses_kg, self.com_fractions, self.inertias_kgm2,
+                         self.friction_nms, self.gravity_mps2)
+
+
+class Surface(_S, kw_only=True):
+    """``kind`` = circle (center_m, radius_m, side), plane (point_m, normal), ellipse
+    (center_m, semi_axes_m, side)."""
+
+    kind: Literal["circle", "plane", "ellipse"] = "circle"
+    center_m: list[float] | None = None
+    radius_m: Pos | None = None
+    semi_axes_m: list[Pos] | None = None
+    point_m: list[float] | None = None
+    normal: list[float] | None = None
+    side: Literal["outside", "inside"] = "outside"
+
+    def __post_init__(self):
+        req = {"circle": ("center_m", "radius_m"), "plane": ("point_m", "normal"),
+               "ellipse": ("center_m", "semi_axes_m")}[self.kind]
+        for k in req:
+            _need(getattr(self, k) is not None, k, f"required for kind = {self.kind!r}")
+        for k in ("center_m", "point_m", "normal", "semi_axes_m"):
+            v = getattr(self, k)
+            if v is not None:
+                _need(len(v) == 2, k, "needs 2 entries (x, y)")
+                _finite(v, k)
+        if self.normal is not None:
+            _need(math.hypot(*self.normal) > 0, "normal", "must be non-zero")
+
+    def build(self):
+        from .surface import make_surface
+        if self.kind == "circle":
+            return make_surface("circle", center_m=self.center_m, radius_m=self.radius_m, side=self.side)
+        if self.kind == "plane":
+            return make_surface("plane", point_m=self.point_m, normal=self.normal)
+        return make_surface("ellipse", center_m=self.center_m, semi_axes_m=self.semi_axes_m, side=self.side)
+
+
+class Plant(_S, kw_only=True):
+    substeps: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 2
+    baumgarte_alpha_per_s: NonNeg = 0.0
+    baumgarte_beta_per_s: NonNeg = 0.0
+    project: bool = True
+    encoder_counts_per_rev: Annotated[int, msgspec.Meta(ge=0)] = 0
+    release_threshold_n: NonNeg = 0.0
+
+
+class Observer(_S, kw_only=True):
+    """Extended-state high-gain (GPI) observer (13)-(17): ``p`` integrators in the
+    disturbance model and either ``poles`` (p+2 negative reals) or ``gains``
+    (lambda_0 .. lambda_{p+1})."""
+
+    p: Annotated[int, msgspec.Meta(ge=1, le=6)] = 2
+    poles: list[float] | None = None
+    gains: list[Pos] | None = None
+
+    def __post_init__(self):
+        _need((self.poles is None) != (self.gains is None), "poles",
+              "give exactly one of poles or gains")
+        v = self.poles if self.poles is not None else self.gains
+        k = "poles" if self.poles is not None else "gains"
+        _need(len(v) == self.p + 2, k, f"needs p + 2 = {self.p + 2} entries, got {len(v)}")
+        _finite(v, k)
+        if self.poles is not None:
+            _need(all(x < 0 for x in self.poles), "poles", "must all be negative (stable)")
+
+    def lambdas(self) -> tuple[float, ...]:
+        """(lambda_0, ..., lambda_{p+1}) of the characteristic polynomial
+        s^{p+2} + lambda_{p+1} s^{p+1} + ... + lambda_0."""
+        if self.gains is not None:
+            return tuple(float(g) for g in self.gains)
+        c = [1.0]                                   # coefficients, highest power first
+        for pole in self.poles:
+            c = [a - pole * b for a, b in zip(c + [0.0], [0.0] + c)]
+        return tuple(reversed(c[1:]))
+
+
+class Estimator(_S, kw_only=True):
+    gamma: Pos = 10.0
+    epsilon_n: Pos = 1e-4
+    initial_gradient: list[float]
+
+    def __post_init__(self):
+        _need(len(self.initial_gradient) == 2, "initial_gradient", "needs 2 entries")
+        _finite(self.initial_gradient, "initial_gradient")
+        _need(abs(math.hypot(*self.initial_gradient) - 1.0) < 1e-9, "initial_gradient",
+              "must be a unit vector (the estimator keeps its norm, (20))")
+
+
+class SlaveController(_S, kw_only=True):
+    K_ps: list[Pos]
+    K_vs: list[Pos]
+    K_is: list[NonNeg]
+    k_Fis: NonNeg
+    elbow: Literal["up", "down"] = "up"
+
+
+class Slave(_S, kw_only=True):
+    observer: Observer
+    estimator: Estimator
+    controller: SlaveController
+
+
+class Master(_S, kw_only=True):
+    """``kind = "ideal"``: the closed loop (62) of a dynamically cancelled master pinned to
+    its virtual surface (docs/model.md)."""
+
+    kind: Literal["ideal"] = "ideal"
+    k_Fv: NonNeg
+    k_Fiv: NonNeg
+    eta_per_s: Pos = 500.0
+    alpha_v: Pos = 1.0
+    xi: Pos = 0.1
+    omega_n_rad_s: Pos = 200.0
+    arm: Arm | None = None
+
+
+class HumanPath(_S, kw_only=True):
+    kind: Literal["arc", "line"] = "arc"
+    start_m: list[float]
+    end_m: list[float]
+    center_m: list[float] | None = None
+    duration_s: Pos = 10.0
+    arc: Literal["short", "long"] = "short"
+
+    def __post_init__(self):
+        for k in ("start_m", "end_m"):
+            _need(len(getattr(self, k)) == 2, k, "needs 2 entries (x, y)")
+            _finite(getattr(self, k), k)
+        if self.kind == "arc":
+            _need(self.center_m is not None and len(self.center_m) == 2, "center_m",
+                  "an arc needs center_m = [x, y]")
+            r0 = math.dist(self.start_m, self.center_m)
+            r1 = math.dist(self.end_m, self.center_m)
+            _need(r0 > 0 and abs(r0 - r1) < 1e-9 * max(1.0, r0), "end_m",
+                  f"start and end must be equidistant from center_m ({r0:.6g} m vs {r1:.6g} m)")
+
+
+class Force(_S, kw_only=True):
+    """Desired contact force: ``paper`` is (87), lambda_sd = base + amplitude
+    cos(0.8 pi t/t_f) sin(1.6 pi t/t_f), held after t_f; ``constant`` is base."""
+
+    kind: Literal["paper", "constant"] = "paper"
+    base_n: NonNeg = 20.0
+    amplitude_n: float = 40.0
+    t_f_s: Pos = 10.0
+
+
+class Human(_S, kw_only=True):
+    K_ph: list[NonNeg]
+    K_vh: list[Pos]
+    K_ih: list[NonNeg]
+    k_Fh: NonNeg
+    k_Fih: NonNeg
+    elbow: Literal["up", "down"] = "up"
+    path: HumanPath
+    force: Force = Force()
+
+
+class Links(_S, kw_only=True):
+    """Delay of each link in ticks (0: the message of the same tick)."""
+
+    plant_to_slave: Ticks = 0
+    slave_to_plant: Ticks = 0
+    master_to_slave: Ticks = 0
+    slave_to_master: Ticks = 0
+
+
+class Scenario(_S, kw_only=True):
+    run: Run = Run()
+    arm: Arm
+    surface: Surface
+    plant: Plant = Plant()
+    slave: Slave
+    master: Master
+    human: Human
+    links: Links = Links()
+
+    def __post_init__(self):
+        n = len(self.arm.lengths_m)
+        _need(n == 2, "arm.lengths_m",
+              "the paper's scheme needs a square task Jacobian (Assumption 1): 2 links")
+        for sec, obj, keys in (("slave.controller", self.slave.controller, ("K_ps", "K_vs", "K_is")),
+                               ("human", self.human, ("K_ph", "K_vh", "K_ih"))):
+            for k in keys:
+                v = getattr(obj, k)
+                _need(len(v) == n, f"{sec}.{k}", f"needs {n} entries (one per joint), got {len(v)}")
+        if self.master.arm is not None:
+            _need(len(self.master.arm.lengths_m) == n, "master.arm.lengths_m",
+                  f"master and slave arms need the same number of joints ({n})")
+        surf = self.surface.build()
+        start = self.human.path.start_m
+        off = surf.phi(start)
+        _need(abs(off) < 1e-6, "human.path.start_m",
+              f"the start point must lie on the surface (phi = {off * 1e3:.4g} mm)")
+        reach = sum(self.arm.lengths_m)
+        for k in ("start_m", "end_m"):
+            p = getattr(self.human.path, k)
+            _need(math.hypot(*p) < reach, f"human.path.{k}", f"out of the arm's reach ({reach} m)")
+
+    @property
+    def n(self) -> int:
+        return len(self.arm.lengths_m)
+
+
+def loads(text: str | bytes, source: str = "<string>") -> Scenario:
+    if isinstance(text, str):
+        text = text.encode()
+    try:
+        return msgspec.toml.decode(text, type=Scenario)
+    except msgspec.ValidationError as e:
+        raise ScenarioError(f"{source}: {e}") from None
+    except msgspec.DecodeError as e:
+        raise ScenarioError(f"{source}: not valid TOML: {e}") from None
+
+
+def load(path: str | Path) -> Scenario:
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise ScenarioError(f"{p}: cannot read scenario: {e.strerror}") from None
+    return loads(data, str(p))
+
+
+def to_dict(sc: Scenario) -> dict:
+    return msgspec.to_builtins(sc)
+
+
+def replace(sc: Scenario, **sections) -> Scenario:
+    """Return a copy with some sections replaced, re-validated (``replace(sc, run=...)``)."""
+    d = to_dict(sc)
+    for k, v in sections.items():
+        d[k] = msgspec.to_builtins(v)
+    return msgspec.convert(d, type=Scenario)

@@ -1,0 +1,132 @@
+"""PNG figures of a run, after the paper's Figures 2-9 (matplotlib, no display needed)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .metrics import grad_angle_deg  # noqa: E402
+
+STYLE = {"desired": dict(color="k", ls="--", lw=1.2), "master": dict(color="tab:blue", lw=1.2),
+         "slave": dict(color="tab:red", ls="-.", lw=1.2)}
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def make_all(a: dict, out_dir: str | Path, surface=None, title: str = "") -> list[Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = a["t_s"]
+    paths = []
+
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    for i, lab in enumerate("xy"):
+        ax[i].plot(t, a[f"x_d_m_{i}"], label="desired", **STYLE["desired"])
+        ax[i].plot(t, a[f"x_m_m_{i}"], label="master", **STYLE["master"])
+        ax[i].plot(t, a[f"x_s_m_{i}"], label="slave", **STYLE["slave"])
+        ax[i].set_ylabel(f"{lab} [m]")
+        ax[i].grid(alpha=0.3)
+    ax[0].legend(loc="best", fontsize=8)
+    ax[0].set_title(f"Position tracking in Cartesian coordinates {title}".strip())
+    ax[1].set_xlabel("t [s]")
+    paths.append(out / "fig2_position.png")
+    _save(fig, paths[-1])
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, (a["x_s_m_0"] - a["x_m_m_0"]) * 1e3, label="x_s - x_m")
+    ax.plot(t, (a["x_s_m_1"] - a["x_m_m_1"]) * 1e3, label="y_s - y_m")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("error [mm]")
+    ax.set_title("Position tracking error")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    paths.append(out / "fig3_position_error.png")
+    _save(fig, paths[-1])
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    if surface is not None:
+        th = np.linspace(0, 2 * np.pi, 721)
+        if hasattr(surface, "r") and hasattr(surface, "h"):
+            ax.fill(surface.h + surface.r * np.cos(th), surface.k + surface.r * np.sin(th),
+                    color="0.85", label="surface (unknown to the slave)")
+    ax.plot(a["x_d_m_0"], a["x_d_m_1"], label="desired", **STYLE["desired"])
+    ax.plot(a["x_m_m_0"], a["x_m_m_1"], label="master", **STYLE["master"])
+    ax.plot(a["x_s_m_0"], a["x_s_m_1"], label="slave", **STYLE["slave"])
+    xs = np.concatenate([a["x_s_m_0"], a["x_d_m_0"]])
+    ys = np.concatenate([a["x_s_m_1"], a["x_d_m_1"]])
+    pad = 0.02
+    ax.set_xlim(xs.min() - pad, xs.max() + pad)
+    ax.set_ylim(ys.min() - pad, ys.max() + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Position tracking in the xy plane")
+    ax.legend(fontsize=8, loc="lower center")
+    ax.grid(alpha=0.3)
+    paths.append(out / "fig4_xy.png")
+    _save(fig, paths[-1])
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, a["lambda_sd_n"], label="desired $\\lambda_{sd}$", **STYLE["desired"])
+    ax.plot(t, a["lambda_s_n"], label="real $\\lambda_s$", color="tab:red", lw=1.2)
+    ax.plot(t, a["lambda_hat_n"], label="estimated $\\hat\\lambda_s$", color="tab:green", lw=1.0)
+    ax.plot(t, a["lambda_v_n"], label="virtual $\\lambda_v$", color="tab:blue", ls=":", lw=1.4)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("force [N]")
+    ax.set_title("Force tracking and estimation")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    paths.append(out / "fig5_force.png")
+    _save(fig, paths[-1])
+
+    for name, y, ttl in (("fig6_force_error.png", a["lambda_s_n"] - a["lambda_sd_n"],
+                          "Force tracking error $\\lambda_s - \\lambda_{sd}$"),
+                         ("fig7_force_estimation_error.png", a["lambda_hat_n"] - a["lambda_s_n"],
+                          "Force estimation error $\\hat\\lambda_s - \\lambda_s$")):
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        ax.plot(t, y, lw=1.0)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("[N]")
+        ax.set_title(ttl)
+        ax.grid(alpha=0.3)
+        if len(t) and t[-1] > 1.0:
+            m = t >= 1.0
+            lim = max(1e-3, float(np.max(np.abs(y[m]))) * 1.3)
+            ax.set_ylim(-lim, lim)
+            ax.text(0.01, 0.95, "y range set by t >= 1 s", transform=ax.transAxes, fontsize=7, va="top")
+        paths.append(out / name)
+        _save(fig, paths[-1])
+
+    for name, tmax, ttl in (("fig8_gradient.png", None, "Estimation of the surface gradient"),
+                            ("fig9_gradient_zoom.png", 1.0, "Surface gradient, first second")):
+        fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+        m = slice(None) if tmax is None else t <= tmax
+        for i in range(2):
+            ax[i].plot(t[m], a[f"n_true_{i}"][m], label="true $J_{\\varphi xs}$", **STYLE["desired"])
+            ax[i].plot(t[m], a[f"jhat_{i}"][m], label="estimate $\\hat J_{\\varphi xs}$", color="tab:red")
+            ax[i].set_ylabel(f"component {i + 1}")
+            ax[i].grid(alpha=0.3)
+        ax[0].legend(fontsize=8)
+        ax[0].set_title(ttl)
+        ax[1].set_xlabel("t [s]")
+        paths.append(out / name)
+        _save(fig, paths[-1])
+
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    ax.semilogy(t, np.maximum(grad_angle_deg(a), 1e-6))
+    ax.axhline(2.0, color="k", ls=":", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("angle [deg]")
+    ax.set_title("Angle between estimated and true surface normal")
+    ax.grid(alpha=0.3, which="both")
+    paths.append(out / "fig_gradient_angle.png")
+    _save(fig, paths[-1])
+    return paths

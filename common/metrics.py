@@ -1,0 +1,63 @@
+"""Run metrics from a record (``metrics.json``); definitions in docs/model.md.
+
+Errors are taken over t >= ``settle_s`` (1 s) unless stated: position |x_s - x_m|, force
+|lambda_s - lambda_sd|, force estimate |lambda_hat - lambda_s|, transparency
+|lambda_v - lambda_s|; the gradient error is the angle between the estimated and the true
+unit normal at the slave tip.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+GRAD_TIMES_S = (0.5, 1.0, 2.0, 10.0)
+
+
+def _rms(v):
+    return float(np.sqrt(np.mean(np.square(v)))) if len(v) else float("nan")
+
+
+def _max(v):
+    return float(np.max(v)) if len(v) else float("nan")
+
+
+def grad_angle_deg(a) -> np.ndarray:
+    j0, j1, n0, n1 = a["jhat_0"], a["jhat_1"], a["n_true_0"], a["n_true_1"]
+    return np.degrees(np.arctan2(np.abs(j0 * n1 - j1 * n0), j0 * n0 + j1 * n1))
+
+
+def compute(a: dict, period_s: float, settle_s: float = 1.0) -> dict:
+    t = a["t_s"]
+    m = t >= settle_s - 1e-12
+    pos = np.hypot(a["x_s_m_0"] - a["x_m_m_0"], a["x_s_m_1"] - a["x_m_m_1"]) * 1e3
+    ferr = np.abs(a["lambda_s_n"] - a["lambda_sd_n"])
+    fest = np.abs(a["lambda_hat_n"] - a["lambda_s_n"])
+    transp = np.abs(a["lambda_v_n"] - a["lambda_s_n"])
+    ang = grad_angle_deg(a)
+    contact = a["contact"] > 0.5
+    grad = {}
+    for ts in GRAD_TIMES_S:
+        k = int(round(ts / period_s))
+        k = min(k, len(t) - 1)
+        grad[f"{ts:g}"] = float(ang[k]) if len(t) and t[k] >= ts - period_s - 1e-9 else None
+    out = {
+        "pos_err_rms_mm": _rms(pos[m]),
+        "pos_err_max_mm": _max(pos[m]),
+        "force_err_rms_n": _rms(ferr[m]),
+        "force_err_max_n": _max(ferr[m]),
+        "force_est_err_rms_n": _rms(fest[m]),
+        "transparency_err_rms_n": _rms(transp[m]),
+        "grad_angle_err_deg": grad,
+        "grad_angle_err_max_after_settle_deg": _max(ang[m]),
+        "constraint_violation_max_mm": _max(np.abs(a["phi_m"][contact]) * 1e3) if contact.any() else 0.0,
+        "contact_force_min_n": float(np.min(a["lambda_s_n"][contact])) if contact.any() else float("nan"),
+        "contact_lost_ticks": int(np.count_nonzero(~contact)),
+        "ticks": int(len(t)),
+        "sim_time_s": float(len(t) * period_s),
+        "settle_s": settle_s,
+    }
+    for k, v in list(out.items()):
+        if isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+    return out

@@ -1,0 +1,102 @@
+"""Per-tick records: Arrow IPC stream files, written in batches.
+
+A record is one table with a ``tick`` column (int64), ``t_s`` (nominal time) and one
+float64 column per scalar signal, units in the names (see docs/record.md).  Rows are
+buffered in memory and written as one record batch every ``flush_ticks`` ticks, so a
+killed writer loses at most that many ticks and a reader can open a run that is still
+being written.  Read it with one line:
+
+    pyarrow.ipc.open_stream("run/record.arrows").read_all().to_pandas()
+
+``read_table`` also accepts truncated files (it keeps the complete batches).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.ipc as ipc
+
+
+class Recorder:
+    def __init__(self, path: str | Path, columns: list[str], flush_ticks: int = 100,
+                 metadata: dict[str, str] | None = None):
+        if len(set(columns)) != len(columns):
+            dup = sorted({c for c in columns if columns.count(c) > 1})
+            raise ValueError(f"duplicate record columns: {dup}")
+        self.columns = ["tick", "t_s"] + list(columns)
+        fields = [pa.field("tick", pa.int64())] + [pa.field(c, pa.float64()) for c in self.columns[1:]]
+        self.schema = pa.schema(fields, metadata=metadata or {})
+        self.path = Path(path)
+        self._sink = pa.OSFile(str(self.path), "wb")
+        self._w = ipc.new_stream(self._sink, self.schema)
+        self._rows: list[tuple] = []
+        self.flush_ticks = flush_ticks
+        self.rows_written = 0
+
+    def append(self, row: tuple):
+        """``row`` = (tick, t_s, *values) in column order."""
+        self._rows.append(row)
+        if len(self._rows) >= self.flush_ticks:
+            self.flush()
+
+    def flush(self):
+        if not self._rows:
+            return
+        cols = list(zip(*self._rows))
+        if len(cols) != len(self.columns):
+            raise ValueError(f"record row has {len(cols)} values, expected {len(self.columns)}")
+        arrays = [pa.array(cols[0], pa.int64())] + [pa.array(c, pa.float64()) for c in cols[1:]]
+        self._w.write_batch(pa.record_batch(arrays, schema=self.schema))
+        self._sink.flush()
+        self.rows_written += len(self._rows)
+        self._rows = []
+
+    def close(self):
+        if self._w is None:
+            return
+        self.flush()
+        self._w.close()
+        self._sink.close()
+        self._w = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_table(path: str | Path) -> tuple[pa.Table, bool]:
+    """Read a record; returns (table, complete).  A file cut short (a killed writer) gives
+    the complete batches and ``complete = False``."""
+    batches, complete = [], True
+    with pa.OSFile(str(path), "rb") as f:
+        try:
+            reader = ipc.open_stream(f)
+        except pa.ArrowInvalid:
+            raise ValueError(f"{path}: not an Arrow IPC stream record") from None
+        schema = reader.schema
+        while True:
+            try:
+                batches.append(reader.read_next_batch())
+            except StopIteration:
+                break
+            except (pa.ArrowInvalid, OSError):
+                complete = False
+                break
+    return pa.Table.from_batches(batches, schema=schema), complete
+
+
+def to_arrays(table: pa.Table) -> dict[str, np.ndarray]:
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def merge_on_tick(tables: list[pa.Table]) -> pa.Table:
+    """Join per-process records on ``tick`` (inner join: ticks every process recorded)."""
+    base = tables[0]
+    for t in tables[1:]:
+        t = t.drop_columns([c for c in ("t_s",) if c in t.column_names])
+        base = base.join(t, keys="tick", join_type="inner")
+    return base.sort_by("tick")

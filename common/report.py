@@ -1,0 +1,57 @@
+"""Metrics and figures from a run directory (``teleop report RUN_DIR``)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from . import config, figures, metrics
+from .record import merge_on_tick, read_table, to_arrays
+
+
+def load_run(run_dir: str | Path):
+    """Return (arrays, complete, scenario) of a run directory: ``record.arrows`` (reference
+    run) or the per-process ``record_*.arrows`` files merged on tick."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: no such run directory")
+    single = d / "record.arrows"
+    if single.exists():
+        table, complete = read_table(single)
+    else:
+        parts = sorted(d.glob("record_*.arrows"))
+        if not parts:
+            raise FileNotFoundError(f"{d}: no record.arrows or record_*.arrows in the run directory")
+        tabs = [read_table(p) for p in parts]
+        complete = all(c for _, c in tabs)
+        table = merge_on_tick([t for t, _ in tabs])
+    sc_path = d / "scenario.json"
+    sc = None
+    if sc_path.exists():
+        import msgspec
+        sc = msgspec.convert(json.loads(sc_path.read_text()), type=config.Scenario)
+    return to_arrays(table), complete, sc
+
+
+def report(run_dir: str | Path, figs: bool = True) -> dict:
+    d = Path(run_dir)
+    a, complete, sc = load_run(d)
+    if len(a.get("tick", [])) == 0:
+        raise ValueError(f"{d}: the record holds no ticks")
+    period = sc.run.period_s if sc is not None else float(a["t_s"][1] - a["t_s"][0])
+    m = metrics.compute(a, period)
+    info_path = d / "run.json"
+    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    m["mode"] = info.get("mode", "unknown")
+    m["wall_time_s"] = info.get("wall_time_s")
+    if "timing" in info:
+        m["timing"] = info["timing"]
+    expected = sc.run.ticks if sc is not None else None
+    m["partial"] = (not complete) or (expected is not None and m["ticks"] < expected)
+    if m["partial"]:
+        m["partial_reason"] = ("record file cut short" if not complete else
+                               f"{m['ticks']} of {expected} ticks recorded")
+    (d / "metrics.json").write_text(json.dumps(m, indent=1))
+    if figs:
+        surf = sc.surface.build() if sc is not None else None
+        figures.make_all(a, d / "figures", surf, title=f"({m['mode']})")
+    return m

@@ -1,0 +1,157 @@
+"""Rigid surfaces as smooth implicit functions phi(x) = 0 with unit gradient on the surface.
+
+The admissible side is ``phi >= 0``; the contact force of the surface on the tip is
+``lambda * grad phi`` with ``lambda >= 0`` (a push).  Each surface gives phi [m], its
+gradient (a unit vector on the surface: the outward normal) and its Hessian [1/m] (for the
+constraint's second derivative).  New shapes register with ``@register("name")`` and take
+their parameters from the scenario's ``[surface]`` table.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Protocol
+
+from .linalg import Vec
+
+
+class Surface(Protocol):
+    def eval(self, x: float, y: float) -> tuple[float, float, float, float, float, float]:
+        """(phi, grad_x, grad_y, hess_xx, hess_xy, hess_yy) in one call (hot path)."""
+    def phi(self, x: Vec) -> float: ...
+    def grad(self, x: Vec) -> Vec: ...
+    def hess(self, x: Vec) -> tuple[float, float, float]: ...   # (xx, xy, yy)
+
+
+SURFACES: dict[str, Callable[..., Surface]] = {}
+
+
+def register(name: str):
+    def deco(cls):
+        SURFACES[name] = cls
+        return cls
+    return deco
+
+
+@register("circle")
+class Circle:
+    """Circle of centre (h, k) and radius r, the paper's (86), as a signed distance.
+
+    (86) writes phi = (x-h)^2 + (y-k)^2 - r^2, whose gradient has norm 2r on the surface;
+    the paper assumes it normalised.  ``|x - c| - r`` has the same zero set and a unit
+    gradient everywhere, so lambda is directly the contact force in newtons.
+    ``side = "outside"`` keeps the tip out of the disc, ``"inside"`` inside it.
+    """
+
+    def __init__(self, center_m, radius_m, side: str = "outside"):
+        self.h, self.k = float(center_m[0]), float(center_m[1])
+        self.r = float(radius_m)
+        self.s = 1.0 if side == "outside" else -1.0
+
+    def phi(self, x: Vec) -> float:
+        return self.s * (math.hypot(x[0] - self.h, x[1] - self.k) - self.r)
+
+    def eval(self, x: float, y: float):
+        dx, dy = x - self.h, y - self.k
+        d = math.sqrt(dx * dx + dy * dy)
+        s = self.s
+        ux, uy = dx / d, dy / d
+        f = s / d
+        return (s * (d - self.r), s * ux, s * uy, f * (1.0 - ux * ux), -f * ux * uy, f * (1.0 - uy * uy))
+
+    def grad(self, x: Vec) -> Vec:
+        dx, dy = x[0] - self.h, x[1] - self.k
+        d = math.hypot(dx, dy)
+        return (self.s * dx / d, self.s * dy / d)
+
+    def hess(self, x: Vec) -> tuple[float, float, float]:
+        dx, dy = x[0] - self.h, x[1] - self.k
+        d = math.hypot(dx, dy)
+        ux, uy = dx / d, dy / d
+        f = self.s / d
+        return (f * (1.0 - ux * ux), -f * ux * uy, f * (1.0 - uy * uy))
+
+    def closest_point(self, x: Vec) -> Vec:
+        dx, dy = x[0] - self.h, x[1] - self.k
+        d = math.hypot(dx, dy)
+        return (self.h + self.r * dx / d, self.k + self.r * dy / d)
+
+
+@register("plane")
+class Plane:
+    """Straight line through ``point_m`` with unit normal ``normal`` (pointing to the free side)."""
+
+    def __init__(self, point_m, normal):
+        nx, ny = float(normal[0]), float(normal[1])
+        nn = math.hypot(nx, ny)
+        self.n = (nx / nn, ny / nn)
+        self.p = (float(point_m[0]), float(point_m[1]))
+
+    def phi(self, x: Vec) -> float:
+        return self.n[0] * (x[0] - self.p[0]) + self.n[1] * (x[1] - self.p[1])
+
+    def eval(self, x: float, y: float):
+        nx, ny = self.n
+        return (nx * (x - self.p[0]) + ny * (y - self.p[1]), nx, ny, 0.0, 0.0, 0.0)
+
+    def grad(self, x: Vec) -> Vec:
+        return self.n
+
+    def hess(self, x: Vec) -> tuple[float, float, float]:
+        return (0.0, 0.0, 0.0)
+
+    def closest_point(self, x: Vec) -> Vec:
+        f = self.phi(x)
+        return (x[0] - f * self.n[0], x[1] - f * self.n[1])
+
+
+@register("ellipse")
+class Ellipse:
+    """Axis-aligned ellipse of centre c and semi-axes (a, b); phi is the algebraic distance
+    (|x'|-1) scaled so that its gradient is a unit vector on the curve."""
+
+    def __init__(self, center_m, semi_axes_m, side: str = "outside"):
+        self.c = (float(center_m[0]), float(center_m[1]))
+        self.a, self.b = float(semi_axes_m[0]), float(semi_axes_m[1])
+        self.s = 1.0 if side == "outside" else -1.0
+
+    def _f(self, x: Vec):
+        u, v = (x[0] - self.c[0]) / self.a, (x[1] - self.c[1]) / self.b
+        rho = math.hypot(u, v)
+        gx, gy = u / (rho * self.a), v / (rho * self.b)      # grad of rho
+        g = math.hypot(gx, gy)
+        return u, v, rho, gx, gy, g
+
+    def phi(self, x: Vec) -> float:
+        u, v, rho, gx, gy, g = self._f(x)
+        return self.s * (rho - 1.0) / g
+
+    def grad(self, x: Vec) -> Vec:
+        # exact gradient of (rho - 1)/|grad rho| on the curve is grad rho/|grad rho|;
+        # off the curve the difference is O(phi), small in the contact band.
+        u, v, rho, gx, gy, g = self._f(x)
+        return (self.s * gx / g, self.s * gy / g)
+
+    def hess(self, x: Vec) -> tuple[float, float, float]:
+        # Hessian of rho / |grad rho| (the part that matters for the curvature term).
+        u, v, rho, gx, gy, g = self._f(x)
+        a2, b2 = self.a * self.a, self.b * self.b
+        hxx = (1.0 / a2 - gx * gx) / rho
+        hyy = (1.0 / b2 - gy * gy) / rho
+        hxy = -gx * gy / rho
+        return (self.s * hxx / g, self.s * hxy / g, self.s * hyy / g)
+
+    def eval(self, x: float, y: float):
+        p = (x, y)
+        return (self.phi(p),) + self.grad(p) + self.hess(p)
+
+    def closest_point(self, x: Vec) -> Vec:
+        u, v, rho, *_ = self._f(x)
+        return (self.c[0] + self.a * u / rho, self.c[1] + self.b * v / rho)
+
+
+def make_surface(kind: str, **params) -> Surface:
+    try:
+        cls = SURFACES[kind]
+    except KeyError:
+        raise ValueError(f"unknown surface kind {kind!r}; known: {sorted(SURFACES)}") from None
+    return cls(**params)

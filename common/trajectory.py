@@ -1,0 +1,75 @@
+"""The human operator's intentions: desired tip path and desired contact force.
+
+Both are pure functions of the nominal time ``t = k * period`` (explicit time, no clock).
+"""
+from __future__ import annotations
+
+import math
+
+from .linalg import Vec
+
+
+def min_jerk(tau: float) -> tuple[float, float]:
+    """Quintic minimum-jerk time law s(tau) on [0, 1] and ds/dtau (held outside)."""
+    if tau <= 0.0:
+        return 0.0, 0.0
+    if tau >= 1.0:
+        return 1.0, 0.0
+    t2 = tau * tau
+    return t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2), 30.0 * t2 * (1.0 - 2.0 * tau + t2)
+
+
+class ArcPath:
+    """Circular arc around ``center`` from ``start`` to ``end`` (short or long way),
+    minimum-jerk in the arc angle over ``duration``, then held."""
+
+    def __init__(self, start, end, center, duration: float, arc: str = "short"):
+        self.c = (float(center[0]), float(center[1]))
+        self.r = math.dist(start, center)
+        self.a0 = math.atan2(start[1] - self.c[1], start[0] - self.c[0])
+        a1 = math.atan2(end[1] - self.c[1], end[0] - self.c[0])
+        d = (a1 - self.a0 + math.pi) % (2.0 * math.pi) - math.pi      # short way, in (-pi, pi]
+        if arc == "long":
+            d = d - math.copysign(2.0 * math.pi, d)
+        self.da = d
+        self.T = float(duration)
+
+    def __call__(self, t: float) -> tuple[Vec, Vec]:
+        """Position [m] and velocity [m/s] at time t."""
+        s, ds = min_jerk(t / self.T)
+        a = self.a0 + self.da * s
+        w = self.da * ds / self.T
+        ca, sa = math.cos(a), math.sin(a)
+        return ((self.c[0] + self.r * ca, self.c[1] + self.r * sa), (-self.r * sa * w, self.r * ca * w))
+
+
+class LinePath:
+    def __init__(self, start, end, duration: float):
+        self.p0 = (float(start[0]), float(start[1]))
+        self.d = (end[0] - start[0], end[1] - start[1])
+        self.T = float(duration)
+
+    def __call__(self, t: float) -> tuple[Vec, Vec]:
+        s, ds = min_jerk(t / self.T)
+        return ((self.p0[0] + self.d[0] * s, self.p0[1] + self.d[1] * s),
+                (self.d[0] * ds / self.T, self.d[1] * ds / self.T))
+
+
+def make_path(cfg):
+    if cfg.kind == "arc":
+        return ArcPath(cfg.start_m, cfg.end_m, cfg.center_m, cfg.duration_s, cfg.arc)
+    return LinePath(cfg.start_m, cfg.end_m, cfg.duration_s)
+
+
+class DesiredForce:
+    """(87): lambda_sd(t) = base + amplitude cos(0.8 pi t/t_f) sin(1.6 pi t/t_f) for
+    t <= t_f, its value at t_f afterwards (``kind = "paper"``), or ``base`` (constant)."""
+
+    def __init__(self, cfg):
+        self.kind, self.b, self.a, self.tf = cfg.kind, cfg.base_n, cfg.amplitude_n, cfg.t_f_s
+
+    def __call__(self, t: float) -> float:
+        if self.kind == "constant":
+            return self.b
+        s = min(t, self.tf) / self.tf
+        return self.b + self.a * math.cos(0.8 * math.pi * s) * math.sin(1.6 * math.pi * s)

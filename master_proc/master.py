@@ -1,0 +1,183 @@
+"""The operator station: human model (34)-(36), virtual surface (26)-(29), Lagrange
+multiplier iteration (30) and master law (31)-(33).
+
+``IdealMaster`` is the default master: the closed loop (62) of a master whose dynamics are
+exactly cancelled by (31), so that (1) + (31) + (34) reduce to the algebraic balance
+
+    Jhat_v^T {k_Fv dlam_vs + k_Fiv dF_vs + k_Fh dlam_vd + k_Fih dF_vd}
+        + Qhat_v {K_ph e_m + K_vh de_m + K_ih int e_m} = 0                       (62)
+
+and the master tip is pinned to its virtual surface phi_v = Jhat (x_m - x_sa) = 0 (26).
+(62) splits (65)-(67) into
+ * the normal balance, which fixes the virtual contact force (docs/model.md):
+       lambda_v = (k_Fv lambda_hat + k_Fh lambda_sd - k_Fiv dF_vs - k_Fih dF_vd) / (k_Fv + k_Fh)
+ * the tangential motion (67), Qhat_v K_vh de_m = -Qhat_v (K_ph e_m + K_ih int e_m),
+   completed by the normal velocity of the moving virtual surface into one n x n solve
+       (Qhat_v K_vh + Phat_v) qd_m = Qhat_v (K_vh qd_d - K_ph e_m - K_ih int e_m) + Jhat_v^+ v_n,
+   v_n = Jhat xd_sa.
+
+Per tick (period dt), inputs: slave feedback (lambda_hat, Jhat, x_s).  Order:
+ 1. human's desired x_d(t), qd_d, q_d = IK(x_d), lambda_sd(t)
+ 2. lambda_v from the normal balance
+ 3. qd_m from the solve above; q_m += dt qd_m (explicit Euler)
+ 4. x_sa: exact discretisation of (27), x_sa += (1 - exp(-eta dt)) (x_s - x_sa)
+ 5. q_m projected onto Jhat (x(q_m) - x_sa) = 0 (two Newton steps): pinned exactly
+ 6. integrals int e_m, dF_vd (36), dF_vs (33) by Euler
+Output (a function of the state only): the master command x_m, xd_m (the velocity of the
+last step), lambda_sd(t).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from common.linalg import Vec, solve
+from common.trajectory import DesiredForce, make_path
+from slave_proc.controller import MasterCommand, SlaveFeedback
+
+
+class MasterState(NamedTuple):
+    q: Vec          # master joint positions [rad]
+    qd: Vec         # master joint velocities over the last tick [rad/s]
+    int_e: Vec      # int e_m [rad s]
+    dF_vd: float    # (36) [N s]
+    dF_vs: float    # (33) [N s]
+    x_sa: Vec       # filtered slave position (27) [m]
+
+
+def bayo_avello_step(lam: float, phi: float, phid: float, phidd: float, alpha: float,
+                     xi: float, wn: float) -> float:
+    """One iteration of (30) with the second derivative in the first term (Bayo-Avello):
+    lambda_{i+1} = lambda_i + alpha (phidd + 2 xi wn phid + wn^2 phi)."""
+    return lam + alpha * (phidd + 2.0 * xi * wn * phid + wn * wn * phi)
+
+
+def virtual_surface(jhat: Vec, jhat_dot: Vec, x_sd: Vec, xd_sd: Vec, xdd_sd: Vec,
+                    x_sa: Vec, xd_sa: Vec, xdd_sa: Vec) -> tuple[float, float, float]:
+    """(26) and dimensionally consistent forms of (28)-(29) (docs/model.md):
+    phi_v = Jhat (x_sd - x_sa), phid_v = Jhat (xd_sd - xd_sa) + Jhat' (x_sd - x_sa),
+    phidd_v ~ Jhat (xdd_sd - xdd_sa) + 2 Jhat' (xd_sd - xd_sa) (Jhat'' neglected)."""
+    dx = (x_sd[0] - x_sa[0], x_sd[1] - x_sa[1])
+    dv = (xd_sd[0] - xd_sa[0], xd_sd[1] - xd_sa[1])
+    da = (xdd_sd[0] - xdd_sa[0], xdd_sd[1] - xdd_sa[1])
+    phi = jhat[0] * dx[0] + jhat[1] * dx[1]
+    phid = jhat[0] * dv[0] + jhat[1] * dv[1] + jhat_dot[0] * dx[0] + jhat_dot[1] * dx[1]
+    phidd = jhat[0] * da[0] + jhat[1] * da[1] + 2.0 * (jhat_dot[0] * dv[0] + jhat_dot[1] * dv[1])
+    return phi, phid, phidd
+
+
+def master_torque(terms, qdd_m: Vec, jv: Vec, k_Fv: float, k_Fiv: float, dlam_vs: float,
+                  dF_vs: float) -> Vec:
+    """(31): tau_m = H qdd_m + C qd_m + D qd_m + g - Jhat_v^T (k_Fv dlam_vs + k_Fiv dF_vs),
+    ``terms`` = arm.terms(q_m, qd_m).  Used by physical master models; the ideal master
+    never evaluates it because (31) cancels the device dynamics exactly."""
+    Hq = tuple(sum(h * a for h, a in zip(row, qdd_m)) for row in terms.H)
+    s = k_Fv * dlam_vs + k_Fiv * dF_vs
+    return tuple(a + b - j * s for a, b, j in zip(Hq, terms.N, jv))
+
+
+class IdealMaster:
+    def __init__(self, arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force,
+                 elbow: str, dt: float):
+        if arm.n != 2:
+            raise ValueError("the master is written for 2-link arms")
+        self.arm, self.n, self.dt = arm, arm.n, dt
+        self.Kp, self.Kv, self.Ki = tuple(K_ph), tuple(K_vh), tuple(K_ih)
+        self.kFh, self.kFih, self.kFv, self.kFiv = k_Fh, k_Fih, k_Fv, k_Fiv
+        if k_Fv + k_Fh <= 0.0:
+            raise ValueError("master.k_Fv + human.k_Fh must be positive (normal force balance)")
+        self.eta = eta
+        self.fa = 1.0 - math.exp(-eta * dt)
+        self.path, self.force = path, force
+        self.elbow = -1 if elbow == "up" else 1
+
+    @classmethod
+    def from_scenario(cls, sc):
+        h, m = sc.human, sc.master
+        arm = (m.arm or sc.arm).build()
+        return cls(arm, h.K_ph, h.K_vh, h.K_ih, h.k_Fh, h.k_Fih, m.k_Fv, m.k_Fiv, m.eta_per_s,
+                   make_path(h.path), DesiredForce(h.force), h.elbow, sc.run.period_s)
+
+    def initial(self, q0: Vec, x_s0: Vec) -> MasterState:
+        n = self.n
+        return MasterState(tuple(q0), (0.0,) * n, (0.0,) * n, 0.0, 0.0, tuple(x_s0))
+
+    def output(self, st: MasterState, k: int) -> MasterCommand:
+        """The master command of tick k: a function of the state (no feedthrough)."""
+        (q0, q1), (v0, v1) = st.q, st.qd
+        _, _, _, _, _, x, y, J00, J01, J10, J11, _, _ = self.arm.terms2(q0, q1, v0, v1)
+        return MasterCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), self.force(k * self.dt))
+
+    def step(self, st: MasterState, fb: SlaveFeedback, k: int):
+        """One tick; returns (state', diagnostics row)."""
+        arm, dt = self.arm, self.dt
+        t = k * dt
+        x_d, (xdd0, xdd1) = self.path(t)
+        q_d = arm.ik(x_d, self.elbow)
+        (D00, D01), (D10, D11) = arm.jacobian(q_d)
+        detD = D00 * D11 - D01 * D10
+        vd0 = (D11 * xdd0 - D01 * xdd1) / detD          # qd_d = J(q_d)^-1 xd_d
+        vd1 = (D00 * xdd1 - D10 * xdd0) / detD
+        lam_sd = self.force(t)
+        lam_hat = fb.lambda_hat
+        jx, jy = fb.jhat
+        lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
+                 - self.kFih * st.dF_vd) / (self.kFv + self.kFh)
+        q0, q1 = st.q
+        _, _, _, _, _, xm, ym, J00, J01, J10, J11, _, _ = arm.terms2(q0, q1, 0.0, 0.0)
+        j0, j1 = jx * J00 + jy * J10, jx * J01 + jy * J11              # Jhat_v
+        jj = j0 * j0 + j1 * j1
+        e0, e1 = q0 - q_d[0], q1 - q_d[1]
+        kp0, kp1 = self.Kp
+        kv0, kv1 = self.Kv
+        ki0, ki1 = self.Ki
+        ie0, ie1 = st.int_e
+        r0 = kv0 * vd0 - kp0 * e0 - ki0 * ie0
+        r1 = kv1 * vd1 - kp1 * e1 - ki1 * ie1
+        jr = j0 * r0 + j1 * r1
+        xs, ys = fb.x_s
+        sa0, sa1 = st.x_sa
+        v_n = self.eta * (jx * (xs - sa0) + jy * (ys - sa1))          # Jhat xd_sa
+        # (Qhat K_vh + Phat) qd = Qhat r + Jhat^+ v_n
+        p00, p01, p11 = j0 * j0 / jj, j0 * j1 / jj, j1 * j1 / jj
+        A00 = kv0 - p00 * kv0 + p00
+        A01 = -p01 * kv1 + p01
+        A10 = -p01 * kv0 + p01
+        A11 = kv1 - p11 * kv1 + p11
+        b0 = r0 - j0 * jr / jj + j0 * v_n / jj
+        b1 = r1 - j1 * jr / jj + j1 * v_n / jj
+        det = A00 * A11 - A01 * A10
+        u0 = (A11 * b0 - A01 * b1) / det
+        u1 = (A00 * b1 - A10 * b0) / det
+        n0, n1 = q0 + dt * u0, q1 + dt * u1
+        fa = self.fa
+        sa0n, sa1n = sa0 + fa * (xs - sa0), sa1 + fa * (ys - sa1)
+        for _ in range(2):                                             # pin to the virtual surface
+            _, _, _, _, _, xn, yn, K00, K01, K10, K11, _, _ = arm.terms2(n0, n1, 0.0, 0.0)
+            phi = jx * (xn - sa0n) + jy * (yn - sa1n)
+            g0, g1 = jx * K00 + jy * K10, jx * K01 + jy * K11
+            f = phi / (g0 * g0 + g1 * g1)
+            n0 -= g0 * f
+            n1 -= g1 * f
+        phi_v = jx * (xm - sa0) + jy * (ym - sa1)                      # (26)
+        # human torque (34), recorded for inspection
+        h0 = kp0 * e0 + kv0 * (u0 - vd0) + ki0 * ie0
+        h1 = kp1 * e1 + kv1 * (u1 - vd1) + ki1 * ie1
+        jh = (j0 * h0 + j1 * h1) / jj
+        fh = self.kFh * (lam_v - lam_sd) + self.kFih * st.dF_vd
+        tau_h = (h0 - j0 * jh + j0 * fh, h1 - j1 * jh + j1 * fh)
+        new = MasterState((n0, n1), ((n0 - q0) / dt, (n1 - q1) / dt), (ie0 + dt * e0, ie1 + dt * e1),
+                          st.dF_vd + dt * (lam_v - lam_sd), st.dF_vs + dt * (lam_v - lam_hat),
+                          (sa0n, sa1n))
+        diag = (x_d + q_d + st.q + (xm, ym, lam_sd, lam_v, st.dF_vd, st.dF_vs, sa0, sa1, phi_v)
+                + tau_h + (lam_hat, jx, jy, xs, ys))
+        return new, diag
+
+    def diag_columns(self) -> list[str]:
+        n = self.n
+        return (["x_d_m_0", "x_d_m_1"] + [f"q_d_rad_{i}" for i in range(n)]
+                + [f"q_m_rad_{i}" for i in range(n)] + ["x_m_m_0", "x_m_m_1", "lambda_sd_n",
+                                                         "lambda_v_n", "dF_vd_ns", "dF_vs_ns",
+                                                         "x_sa_m_0", "x_sa_m_1", "phi_v_m"]
+                + [f"tau_h_nm_{i}" for i in range(n)]
+                + ["lambda_hat_fb_n", "jhat_fb_0", "jhat_fb_1", "x_s_fb_m_0", "x_s_fb_m_1"])

@@ -1,0 +1,172 @@
+"""The slave arm in contact with a rigid surface of unknown shape: the "hardware".
+
+Pure tick-driven model (no I/O, no clock).  Per 1 ms tick the joint torque is held
+(zero-order hold) and the constrained dynamics
+
+    H(q) qdd + C(q, qd) qd + D qd + g(q) = tau + J_phi(q)^T lambda,     phi(x(q)) = 0   (2)-(4)
+
+are integrated with ``substeps`` fixed RK4 steps.  The multiplier is (A2) with the sign
+that makes (2) consistent (docs/model.md):
+
+    lambda = -(J_phi H^-1 J_phi^T)^-1 [J_phi H^-1 (tau - N) + Jdot_phi qd + 2 a phidot + b^2 phi]
+
+(a, b: optional Baumgarte terms).  After every substep in contact, q and qd are projected
+back onto the constraint (one Newton step on phi, a mass-weighted velocity projection), so
+the tip stays on the surface to rounding.  The contact is unilateral: when the multiplier
+would pull (lambda < -release_threshold) the tip leaves the surface and moves freely; when
+phi becomes negative again the tip re-contacts with a perfectly inelastic impact (the
+normal velocity is removed by the impulse H^-1 J_phi^T mu).
+
+Inputs per tick: tau [N m].  Outputs: ``measure`` -> joint positions q [rad] (optionally
+quantised to encoder counts) -- the only thing a controller may see; ``step`` also returns
+the ground truth of the tick (qd, x, lambda, phi, contact, true normal) for recording.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from common.linalg import Vec
+
+
+class PlantState(NamedTuple):
+    q: Vec            # joint positions [rad]
+    qd: Vec           # joint velocities [rad/s]
+    contact: bool     # tip on the surface (bilateral constraint active)
+
+
+class ContactPlant:
+    """Constrained planar arm; see the module docstring.  ``dt`` is the tick period [s]."""
+
+    def __init__(self, arm, surface, dt: float, substeps: int = 2, alpha: float = 0.0,
+                 beta: float = 0.0, project: bool = True, encoder_counts_per_rev: int = 0,
+                 release_threshold: float = 0.0):
+        if arm.n != 2:
+            raise ValueError("the plant's hot path is written for 2-link arms")
+        self.arm, self.surf = arm, surface
+        self.n = arm.n
+        self._t2 = arm.terms2
+        self._sev = surface.eval
+        self.dt = float(dt)
+        self.m = int(substeps)
+        self.h = self.dt / self.m
+        self.a2, self.b2 = 2.0 * alpha, beta * beta
+        self.project = project
+        self.q_lsb = 2.0 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
+        self.release = float(release_threshold)
+
+    @classmethod
+    def from_scenario(cls, sc):
+        p = sc.plant
+        return cls(sc.arm.build(), sc.surface.build(), sc.run.period_s, p.substeps,
+                   p.baumgarte_alpha_per_s, p.baumgarte_beta_per_s, p.project,
+                   p.encoder_counts_per_rev, p.release_threshold_n)
+
+    # ------------------------------------------------------------------ interface
+    def initial(self, q0: Vec) -> PlantState:
+        """At rest at q0; in contact when the tip is on the surface (|phi| < 1 um)."""
+        x = self.arm.fk(q0)
+        return PlantState(tuple(q0), (0.0,) * self.n, abs(self.surf.phi(x)) < 1e-6)
+
+    def measure(self, st: PlantState) -> Vec:
+        """Encoder reading of q (rounded to the nearest count when quantised)."""
+        if not self.q_lsb:
+            return st.q
+        lsb = self.q_lsb
+        return tuple(round(qi / lsb) * lsb for qi in st.q)
+
+    def step(self, st: PlantState, tau: Vec):
+        """Advance one tick with ``tau`` held.  Returns (state at k+1, truth at k): the
+        truth row holds q, qd, x, lambda, phi, contact and the true unit normal at the start
+        of the tick (``truth_columns``); lambda is 0 whenever the tip is free."""
+        (q0, q1), (v0, v1), contact = st
+        t0, t1 = tau
+        lam_start = 0.0
+        acc = self._accel
+        h = self.h
+        h2, h6 = 0.5 * h, h / 6.0
+        for i in range(self.m):
+            if contact:
+                a0, a1, lam = acc(q0, q1, v0, v1, t0, t1, True)
+                if lam < -self.release:
+                    contact, lam = False, 0.0
+                    a0, a1, _ = acc(q0, q1, v0, v1, t0, t1, False)
+                if i == 0:
+                    lam_start = lam
+            else:
+                a0, a1, _ = acc(q0, q1, v0, v1, t0, t1, False)
+            # classical RK4, mode fixed over the substep
+            b0, b1, _ = acc(q0 + h2 * v0, q1 + h2 * v1, v0 + h2 * a0, v1 + h2 * a1, t0, t1, contact)
+            u0, u1 = v0 + h2 * a0, v1 + h2 * a1
+            c0, c1, _ = acc(q0 + h2 * u0, q1 + h2 * u1, v0 + h2 * b0, v1 + h2 * b1, t0, t1, contact)
+            w0, w1 = v0 + h2 * b0, v1 + h2 * b1
+            d0, d1, _ = acc(q0 + h * w0, q1 + h * w1, v0 + h * c0, v1 + h * c1, t0, t1, contact)
+            z0, z1 = v0 + h * c0, v1 + h * c1
+            q0 += h6 * (v0 + 2.0 * u0 + 2.0 * w0 + z0)
+            q1 += h6 * (v1 + 2.0 * u1 + 2.0 * w1 + z1)
+            v0 += h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            v1 += h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            if contact:
+                if self.project:
+                    q0, q1, v0, v1 = self._project(q0, q1, v0, v1, 1)
+            else:
+                x = self.arm.fk((q0, q1))
+                if self.surf.phi(x) < 0.0:
+                    q0, q1, v0, v1 = self._project(q0, q1, v0, v1, 3)
+                    contact = True
+        x0 = self.arm.fk(st.q)
+        ev = self._sev(x0[0], x0[1])
+        truth = st.q + st.qd + x0 + (lam_start, ev[0], 1.0 if st.contact else 0.0, ev[1], ev[2])
+        return PlantState((q0, q1), (v0, v1), contact), truth
+
+    def truth_columns(self) -> list[str]:
+        n = self.n
+        return ([f"q_s_rad_{i}" for i in range(n)] + [f"qd_s_rad_s_{i}" for i in range(n)]
+                + ["x_s_m_0", "x_s_m_1", "lambda_s_n", "phi_m", "contact", "n_true_0", "n_true_1"])
+
+    # ------------------------------------------------------------------ internals
+    def constrained_accel(self, q: Vec, qd: Vec, tau: Vec, contact: bool = True):
+        """qdd [rad/s^2] and lambda [N] at (q, qd) under tau (for tests and tools)."""
+        a0, a1, lam = self._accel(q[0], q[1], qd[0], qd[1], tau[0], tau[1], contact)
+        return (a0, a1), lam
+
+    def _accel(self, q0, q1, v0, v1, t0, t1, contact):
+        H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+        det = H00 * H11 - H01 * H01
+        r0, r1 = t0 - N0, t1 - N1
+        a0 = (H11 * r0 - H01 * r1) / det
+        a1 = (H00 * r1 - H01 * r0) / det
+        if not contact:
+            return a0, a1, 0.0
+        phi, nx, ny, hxx, hxy, hyy = self._sev(x, y)
+        j0 = nx * J00 + ny * J10                 # J_phi = n^T J
+        j1 = nx * J01 + ny * J11
+        xd = J00 * v0 + J01 * v1
+        yd = J10 * v0 + J11 * v1
+        jdq = hxx * xd * xd + 2.0 * hxy * xd * yd + hyy * yd * yd + nx * jd0 + ny * jd1
+        w0 = (H11 * j0 - H01 * j1) / det         # H^-1 J_phi^T
+        w1 = (H00 * j1 - H01 * j0) / det
+        lam = -(j0 * a0 + j1 * a1 + jdq + self.a2 * (j0 * v0 + j1 * v1) + self.b2 * phi) / (j0 * w0 + j1 * w1)
+        return a0 + w0 * lam, a1 + w1 * lam, lam
+
+    def _project(self, q0, q1, v0, v1, newton: int):
+        """Newton steps on phi(q) = 0 (minimum-norm), then remove the normal velocity with
+        the mass-weighted projection qd -= H^-1 J^T (J H^-1 J^T)^-1 J qd: an inelastic
+        impulse at re-contact, a rounding-size drift correction otherwise."""
+        for _ in range(newton):
+            H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+            phi, nx, ny = self._sev(x, y)[:3]
+            j0 = nx * J00 + ny * J10
+            j1 = nx * J01 + ny * J11
+            f = phi / (j0 * j0 + j1 * j1)
+            q0 -= j0 * f
+            q1 -= j1 * f
+        H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+        phi, nx, ny = self._sev(x, y)[:3]
+        j0 = nx * J00 + ny * J10
+        j1 = nx * J01 + ny * J11
+        det = H00 * H11 - H01 * H01
+        w0 = (H11 * j0 - H01 * j1) / det
+        w1 = (H00 * j1 - H01 * j0) / det
+        mu = (j0 * v0 + j1 * v1) / (j0 * w0 + j1 * w1)
+        return q0, q1, v0 - w0 * mu, v1 - w1 * mu

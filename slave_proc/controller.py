@@ -1,0 +1,141 @@
+"""The slave controller: observer + surface estimator + hybrid position/force law.
+
+One tick (period dt), inputs: measured joint positions q [rad] and the latest master
+command (x_m [m], xd_m [m/s], lambda_sd [N]).  Order within the tick:
+
+1. H(q), N(q, q2hat), x_s = x(q), J(q)                     (one ``arm.terms`` call)
+2. f = J^-T H zhat_1, lambda_hat = |f|                      (18)
+3. Jhat_s = Jhat J(q), Jhat_s^+ , Qhat_s                    (21)
+4. q_sd = IK(x_m) on the configured elbow branch, qd_sd = J(q_sd)^-1 xd_m       (22)
+5. tau = -K_ps e_s - K_vs (q2hat - qd_sd) - Qhat_s K_is int e_s
+         - Jhat_s^T lambda_sd + Jhat_s^+ k_Fis dFbar_s                           (23)-(25)
+6. integrals: int e_s += dt e_s, dFbar_s += dt (lambda_hat - lambda_sd)
+7. Jhat <- estimator step with f                             (19)
+8. observer step with (q, tau)                               (13)-(17)
+
+Outputs: tau [N m] to the plant, feedback (lambda_hat [N], Jhat, x_s [m], xd_s_hat [m/s])
+to the master, and a diagnostics row for the record.  State: observer, Jhat, the two
+integrals and the last good q_sd (kept when x_m is out of reach).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from common.linalg import Vec
+
+from .estimator import GradientEstimator
+from .observer import GPIObserver, ObserverState
+
+
+class MasterCommand(NamedTuple):
+    x_m: Vec          # master tip position [m] (the slave's desired position)
+    xd_m: Vec         # master tip velocity [m/s]
+    lambda_sd: float  # desired contact force [N]
+
+
+class SlaveFeedback(NamedTuple):
+    lambda_hat: float  # estimated contact force [N]
+    jhat: Vec          # estimated unit surface normal
+    x_s: Vec           # slave tip position from the measured q [m]
+    xd_s: Vec          # slave tip velocity from the observer [m/s]
+
+
+class SlaveState(NamedTuple):
+    obs: ObserverState
+    jhat: Vec
+    int_e: Vec
+    dFbar: float
+    q_sd: Vec
+    ik_failures: int
+
+
+class SlaveController:
+    def __init__(self, arm, lambdas, gamma, epsilon, K_ps, K_vs, K_is, k_Fis, elbow: str, dt: float):
+        if arm.n != 2:
+            raise ValueError("the slave controller is written for 2-link arms")
+        self.arm = arm
+        self.n = arm.n
+        self.obs = GPIObserver(arm, lambdas, dt)
+        self.est = GradientEstimator(gamma, epsilon, dt)
+        self.Kp, self.Kv, self.Ki = tuple(K_ps), tuple(K_vs), tuple(K_is)
+        self.kF = float(k_Fis)
+        self.elbow = -1 if elbow == "up" else 1
+        self.dt = dt
+
+    @classmethod
+    def from_scenario(cls, sc):
+        s = sc.slave
+        c = s.controller
+        return cls(sc.arm.build(), s.observer.lambdas(), s.estimator.gamma, s.estimator.epsilon_n,
+                   c.K_ps, c.K_vs, c.K_is, c.k_Fis, c.elbow, sc.run.period_s)
+
+    def initial(self, q0: Vec, jhat0: Vec) -> SlaveState:
+        n = self.n
+        return SlaveState(self.obs.initial(q0), tuple(jhat0), (0.0,) * n, 0.0, tuple(q0), 0)
+
+    def initial_feedback(self, q0: Vec, jhat0: Vec) -> SlaveFeedback:
+        return SlaveFeedback(0.0, tuple(jhat0), self.arm.fk(q0), (0.0, 0.0))
+
+    def step(self, st: SlaveState, q: Vec, cmd: MasterCommand):
+        """One tick; returns (state', tau, feedback, diagnostics row)."""
+        arm, dt = self.arm, self.dt
+        obs = st.obs
+        q0, q1 = q
+        w0, w1 = obs.q2hat
+        H00, H01, H11, N0, N1, xs, ys, J00, J01, J10, J11, _, _ = arm.terms2(q0, q1, w0, w1)
+        z0, z1 = obs.z[0]
+        # (18): f = J^-T H zhat_1, lambda_hat = |f|
+        hz0, hz1 = H00 * z0 + H01 * z1, H01 * z0 + H11 * z1
+        detJ = J00 * J11 - J01 * J10
+        fx = (J11 * hz0 - J10 * hz1) / detJ
+        fy = (J00 * hz1 - J01 * hz0) / detJ
+        lam_hat = math.sqrt(fx * fx + fy * fy)
+        jx, jy = st.jhat
+        js0, js1 = jx * J00 + jy * J10, jx * J01 + jy * J11                  # (21)
+        jj = js0 * js0 + js1 * js1
+        jp0, jp1 = js0 / jj, js1 / jj                                         # Jhat_s^+
+        # desired joint motion from the master pose (22)
+        q_sd, fails = st.q_sd, st.ik_failures
+        try:
+            q_sd = arm.ik(cmd.x_m, self.elbow)
+        except ValueError:
+            fails += 1
+        (D00, D01), (D10, D11) = arm.jacobian(q_sd)
+        xdm0, xdm1 = cmd.xd_m
+        detD = D00 * D11 - D01 * D10
+        qdd0 = (D11 * xdm0 - D01 * xdm1) / detD
+        qdd1 = (D00 * xdm1 - D10 * xdm0) / detD
+        e0, e1 = q0 - q_sd[0], q1 - q_sd[1]
+        kp0, kp1 = self.Kp
+        kv0, kv1 = self.Kv
+        ki0, ki1 = self.Ki
+        ie0, ie1 = st.int_e
+        i0, i1 = ki0 * ie0, ki1 * ie1
+        pi = js0 * i0 + js1 * i1
+        lam_sd = cmd.lambda_sd
+        fterm = self.kF * st.dFbar
+        tau = (-kp0 * e0 - kv0 * (w0 - qdd0) - (i0 - jp0 * pi) - js0 * lam_sd + jp0 * fterm,
+               -kp1 * e1 - kv1 * (w1 - qdd1) - (i1 - jp1 * pi) - js1 * lam_sd + jp1 * fterm)   # (23)
+        int_e = (ie0 + dt * e0, ie1 + dt * e1)
+        dFbar = st.dFbar + dt * (lam_hat - lam_sd)                            # (24)-(25)
+        jhat = self.est.step(st.jhat, (fx, fy), lam_hat)                      # (19)
+        obs_new = self.obs.step(obs, q, tau, ((H00, H01), (H01, H11)), (N0, N1))   # (13)-(17)
+        xd_s = (J00 * w0 + J01 * w1, J10 * w0 + J11 * w1)
+        fb = SlaveFeedback(lam_hat, st.jhat, (xs, ys), xd_s)
+        diag = (q + obs.qhat + obs.q2hat + sum(obs.z, ()) + (lam_hat, fx, fy) + st.jhat + tau + q_sd
+                + (e0, e1, st.dFbar) + cmd.x_m + cmd.xd_m + (lam_sd, float(fails)))
+        return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tau, fb, diag
+
+    def diag_columns(self) -> list[str]:
+        n, p = self.n, self.obs.p
+        cols = [f"q_meas_rad_{i}" for i in range(n)] + [f"qhat_rad_{i}" for i in range(n)]
+        cols += [f"q2hat_rad_s_{i}" for i in range(n)]
+        for j in range(p):
+            cols += [f"zhat{j + 1}_{i}" for i in range(n)]
+        cols += ["lambda_hat_n", "f_hat_n_0", "f_hat_n_1", "jhat_0", "jhat_1"]
+        cols += [f"tau_s_nm_{i}" for i in range(n)] + [f"q_sd_rad_{i}" for i in range(n)]
+        cols += [f"e_s_rad_{i}" for i in range(n)]
+        cols += ["dFbar_s_ns", "x_m_cmd_m_0", "x_m_cmd_m_1", "xd_m_cmd_m_s_0", "xd_m_cmd_m_s_1",
+                 "lambda_sd_cmd_n", "ik_failures"]
+        return cols

@@ -1,0 +1,33 @@
+"""On-line estimate of the unit surface normal in task space, (19)-(20).
+
+State: Jhat, the estimated unit gradient of the surface [-] (a row of R^2).
+Input per tick: the estimated contact force f = J^-T H zhat_1 [N] and its norm lambda_hat.
+
+(19) is   d/dt Jhat^T = gamma/(lambda_hat + eps) Qhat f,   Qhat = I - Jhat^T Jhat,
+which rotates Jhat towards f/|f| on the unit circle: with alpha the angle from f to Jhat,
+d alpha/dt = -c sin(alpha), c = gamma |f|/(lambda_hat + eps).  With f held over a tick
+this has the closed-form solution tan(alpha_1/2) = tan(alpha_0/2) exp(-c dt), used here:
+the step never overshoots, and ||Jhat|| = 1 is kept to rounding at every tick (20), where
+an Euler step would make the norm grow by (c dt sin alpha)^2 / 2 per tick.
+"""
+from __future__ import annotations
+
+import math
+
+from common.linalg import Vec
+
+
+class GradientEstimator:
+    def __init__(self, gamma: float, epsilon: float, dt: float):
+        self.gamma, self.eps, self.dt = gamma, epsilon, dt
+
+    def step(self, jhat: Vec, f: Vec, lam_hat: float) -> Vec:
+        if lam_hat <= 0.0:
+            return jhat
+        c = self.gamma * lam_hat / (lam_hat + self.eps)
+        fx, fy = f[0] / lam_hat, f[1] / lam_hat               # unit direction of f
+        # signed angle from f to jhat
+        alpha = math.atan2(fx * jhat[1] - fy * jhat[0], fx * jhat[0] + fy * jhat[1])
+        a1 = 2.0 * math.atan(math.tan(0.5 * alpha) * math.exp(-c * self.dt))
+        ca, sa = math.cos(a1), math.sin(a1)
+        return (ca * fx - sa * fy, sa * fx + ca * fy)

@@ -1,0 +1,78 @@
+"""Extended-state high-gain (GPI) observer, (13)-(17), and the force estimate (18).
+
+State (per joint, n joints): qhat [rad], q2hat [rad/s] and the p disturbance states
+zhat_1 .. zhat_p (zhat_1 [rad/s^2] estimates z_1 = H^-1 J_phi^T lambda of (9)).
+Inputs per tick: measured q [rad] and the torque tau [N m] applied over the tick.
+Gains lambda_0 .. lambda_{p+1} (scalars times identity) are the coefficients of the
+observer's characteristic polynomial s^{p+2} + lambda_{p+1} s^{p+1} + ... + lambda_0.
+
+Discretisation (period dt): forward Euler with the measurement of the tick and the torque
+held over it,
+
+    qhat'    = q2hat + lambda_{p+1} qtilde                                   (13)
+    q2hat'   = H(q)^-1 (tau - N(q, q2hat)) + zhat_1 + lambda_p qtilde        (14)
+    zhat_i'  = zhat_{i+1} + lambda_{p-i} qtilde,  i = 1 .. p-1               (15)-(16)
+    zhat_p'  = lambda_0 qtilde                                               (17)
+
+with qtilde = q - qhat.  For the linear error dynamics this maps the continuous poles s to
+1 + s dt (0.96 for the paper's -40 rad/s at 1 kHz): stable and within 0.1 % of exact.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from common.linalg import Vec, solve
+
+
+class ObserverState(NamedTuple):
+    qhat: Vec
+    q2hat: Vec
+    z: tuple[Vec, ...]          # (zhat_1, ..., zhat_p)
+
+
+class GPIObserver:
+    def __init__(self, arm, lambdas: tuple[float, ...], dt: float):
+        if arm.n != 2:
+            raise ValueError("the observer's hot path is written for 2-link arms")
+        self.arm = arm
+        self.lam = tuple(lambdas)
+        self.p = len(lambdas) - 2
+        self.dt = dt
+
+    def initial(self, q0: Vec) -> ObserverState:
+        n = len(q0)
+        return ObserverState(tuple(q0), (0.0,) * n, tuple((0.0,) * n for _ in range(self.p)))
+
+    def step(self, st: ObserverState, q: Vec, tau: Vec, H=None, N=None) -> ObserverState:
+        """One tick.  ``H = H(q)`` and ``N = N(q, q2hat)`` may be passed in when the caller
+        already computed them (the slave controller does)."""
+        if H is None:
+            T = self.arm.terms(q, st.q2hat)
+            H, N = T.H, T.N
+        dt, lam, p = self.dt, self.lam, self.p
+        (H00, H01), (_, H11) = H
+        r0, r1 = tau[0] - N[0], tau[1] - N[1]
+        det = H00 * H11 - H01 * H01
+        acc0 = (H11 * r0 - H01 * r1) / det
+        acc1 = (H00 * r1 - H01 * r0) / det
+        e0, e1 = q[0] - st.qhat[0], q[1] - st.qhat[1]
+        (x0, x1), (w0, w1), z = st.qhat, st.q2hat, st.z
+        lq, lw = lam[p + 1], lam[p]
+        qhat = (x0 + dt * (w0 + lq * e0), x1 + dt * (w1 + lq * e1))
+        q2hat = (w0 + dt * (acc0 + z[0][0] + lw * e0), w1 + dt * (acc1 + z[0][1] + lw * e1))
+        znew = []
+        for i in range(p - 1):
+            li = lam[p - 1 - i]
+            zi, zn = z[i], z[i + 1]
+            znew.append((zi[0] + dt * (zn[0] + li * e0), zi[1] + dt * (zn[1] + li * e1)))
+        zl = z[p - 1]
+        znew.append((zl[0] + dt * lam[0] * e0, zl[1] + dt * lam[0] * e1))
+        return ObserverState(qhat, q2hat, tuple(znew))
+
+
+def force_estimate(J, H, z1) -> tuple[float, Vec]:
+    """(18): the Cartesian force of the surface on the tip, f = J^-T H zhat_1 [N], and its
+    norm lambda_hat = ||f|| [N] (the paper's estimate; always >= 0)."""
+    hz = tuple(sum(h * z for h, z in zip(row, z1)) for row in H)
+    f = solve(tuple(zip(*J)), hz)
+    return (f[0] * f[0] + f[1] * f[1]) ** 0.5, f
