@@ -138,8 +138,9 @@ class PlanarArm:
         l1, l2 = self.l
         r2 = x[0] * x[0] + x[1] * x[1]
         c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
-        if not -1.0 <= c2 <= 1.0:
+        if not -1.0 - 1e-12 <= c2 <= 1.0 + 1e-12:      # rounding at the workspace boundary
             raise ValueError(f"tip position ({x[0]:.4f}, {x[1]:.4f}) m is out of reach")
+        c2 = min(1.0, max(-1.0, c2))
         s2 = math.copysign(math.sqrt(max(0.0, 1.0 - c2 * c2)), elbow)
         q2 = math.atan2(s2, c2)
         q1 = math.atan2(x[1], x[0]) - math.atan2(l2 * s2, l1 + l2 * c2)

@@ -104,7 +104,7 @@ class Surface(_S, kw_only=True):
 
 
 class Plant(_S, kw_only=True):
-    substeps: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 2
+    substeps: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 1
     baumgarte_alpha_per_s: NonNeg = 0.0
     baumgarte_beta_per_s: NonNeg = 0.0
     project: bool = True

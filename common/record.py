@@ -44,10 +44,13 @@ class Recorder:
     def flush(self):
         if not self._rows:
             return
-        cols = list(zip(*self._rows))
-        if len(cols) != len(self.columns):
-            raise ValueError(f"record row has {len(cols)} values, expected {len(self.columns)}")
-        arrays = [pa.array(cols[0], pa.int64())] + [pa.array(c, pa.float64()) for c in cols[1:]]
+        try:
+            m = np.array(self._rows, dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"record rows must each hold {len(self.columns)} numbers") from None
+        if m.ndim != 2 or m.shape[1] != len(self.columns):
+            raise ValueError(f"record row has {m.shape[-1]} values, expected {len(self.columns)}")
+        arrays = [pa.array(m[:, 0].astype(np.int64))] + [pa.array(m[:, i]) for i in range(1, m.shape[1])]
         self._w.write_batch(pa.record_batch(arrays, schema=self.schema))
         self._sink.flush()
         self.rows_written += len(self._rows)

@@ -104,48 +104,63 @@ class Plane:
         return (x[0] - f * self.n[0], x[1] - f * self.n[1])
 
 
+class ImplicitSurface:
+    """Base for new shapes: define ``phi`` (unit gradient on the surface) and, optionally,
+    ``closest_point``; the gradient and Hessian default to central differences of phi
+    (step ``fd_step_m``), accurate to ~1e-6 relative -- override them when exact forms
+    are known."""
+
+    fd_step_m = 1e-5
+
+    def phi(self, x: Vec) -> float:
+        raise NotImplementedError
+
+    def grad(self, x: Vec) -> Vec:
+        h = self.fd_step_m
+        f = self.phi
+        return ((f((x[0] + h, x[1])) - f((x[0] - h, x[1]))) / (2 * h),
+                (f((x[0], x[1] + h)) - f((x[0], x[1] - h))) / (2 * h))
+
+    def hess(self, x: Vec) -> tuple[float, float, float]:
+        h = self.fd_step_m
+        f = self.phi
+        c = f(x)
+        xx = (f((x[0] + h, x[1])) - 2 * c + f((x[0] - h, x[1]))) / (h * h)
+        yy = (f((x[0], x[1] + h)) - 2 * c + f((x[0], x[1] - h))) / (h * h)
+        xy = (f((x[0] + h, x[1] + h)) - f((x[0] + h, x[1] - h)) - f((x[0] - h, x[1] + h))
+              + f((x[0] - h, x[1] - h))) / (4 * h * h)
+        return (xx, xy, yy)
+
+    def eval(self, x: float, y: float):
+        p = (x, y)
+        return (self.phi(p),) + self.grad(p) + self.hess(p)
+
+
 @register("ellipse")
-class Ellipse:
-    """Axis-aligned ellipse of centre c and semi-axes (a, b); phi is the algebraic distance
-    (|x'|-1) scaled so that its gradient is a unit vector on the curve."""
+class Ellipse(ImplicitSurface):
+    """Axis-aligned ellipse of centre c and semi-axes (a, b): phi = (rho - 1)/|grad rho|
+    with rho = |((x-cx)/a, (y-cy)/b)|, a first-order signed distance with unit gradient on
+    the curve; derivatives by central differences (an example of a user-added shape)."""
+
+    fd_step_m = 1e-5
 
     def __init__(self, center_m, semi_axes_m, side: str = "outside"):
         self.c = (float(center_m[0]), float(center_m[1]))
         self.a, self.b = float(semi_axes_m[0]), float(semi_axes_m[1])
         self.s = 1.0 if side == "outside" else -1.0
 
-    def _f(self, x: Vec):
+    def phi(self, x: Vec) -> float:
         u, v = (x[0] - self.c[0]) / self.a, (x[1] - self.c[1]) / self.b
         rho = math.hypot(u, v)
-        gx, gy = u / (rho * self.a), v / (rho * self.b)      # grad of rho
-        g = math.hypot(gx, gy)
-        return u, v, rho, gx, gy, g
-
-    def phi(self, x: Vec) -> float:
-        u, v, rho, gx, gy, g = self._f(x)
+        if rho == 0.0:
+            return -self.s * min(self.a, self.b)
+        g = math.hypot(u / (rho * self.a), v / (rho * self.b))
         return self.s * (rho - 1.0) / g
 
-    def grad(self, x: Vec) -> Vec:
-        # exact gradient of (rho - 1)/|grad rho| on the curve is grad rho/|grad rho|;
-        # off the curve the difference is O(phi), small in the contact band.
-        u, v, rho, gx, gy, g = self._f(x)
-        return (self.s * gx / g, self.s * gy / g)
-
-    def hess(self, x: Vec) -> tuple[float, float, float]:
-        # Hessian of rho / |grad rho| (the part that matters for the curvature term).
-        u, v, rho, gx, gy, g = self._f(x)
-        a2, b2 = self.a * self.a, self.b * self.b
-        hxx = (1.0 / a2 - gx * gx) / rho
-        hyy = (1.0 / b2 - gy * gy) / rho
-        hxy = -gx * gy / rho
-        return (self.s * hxx / g, self.s * hxy / g, self.s * hyy / g)
-
-    def eval(self, x: float, y: float):
-        p = (x, y)
-        return (self.phi(p),) + self.grad(p) + self.hess(p)
-
     def closest_point(self, x: Vec) -> Vec:
-        u, v, rho, *_ = self._f(x)
+        """A point of the curve on the ray from the centre (not the nearest one if a != b)."""
+        u, v = (x[0] - self.c[0]) / self.a, (x[1] - self.c[1]) / self.b
+        rho = math.hypot(u, v)
         return (self.c[0] + self.a * u / rho, self.c[1] + self.b * v / rho)
 
 

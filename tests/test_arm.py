@@ -448,9 +448,6 @@ def test_ik_near_boundary_and_out_of_reach():
         PlanarArm((0.3, 0.3, 0.3), (1.0, 1.0, 1.0)).ik((0.2, 0.2), 1)
 
 
-@pytest.mark.xfail(strict=False, reason="ik() has no rounding tolerance on cos(q2): fk() of a "
-                   "fully stretched (q2 = 0) or folded (q2 = pi) arm is often rejected as out of "
-                   "reach, e.g. ik((0.76, 0.0)) for the paper arm gives c2 = 1 + 2.2e-16")
 def test_ik_accepts_fk_of_boundary_configurations():
     for arm in IK_ARMS:
         for q2 in (0.0, math.pi):

@@ -193,8 +193,8 @@ def test_ellipse_on_curve(side):
             x = ellipse_point(e, t)
             assert e.phi(x) == pytest.approx(0.0, abs=1e-14)
             g = A(e.grad(x))
-            assert np.linalg.norm(g) == pytest.approx(1.0, abs=1e-13)
-            np.testing.assert_allclose(g, s * ellipse_outward_normal(e, t), atol=1e-12)
+            assert np.linalg.norm(g) == pytest.approx(1.0, abs=1e-6)   # central differences
+            np.testing.assert_allclose(g, s * ellipse_outward_normal(e, t), atol=1e-6)
             # on the curve grad is the exact gradient of phi
             np.testing.assert_allclose(g, fd_grad(e.phi, x), rtol=0, atol=1e-7)
             # the tangential curvature term t^T hess t (what the constraint's second
@@ -206,16 +206,11 @@ def test_ellipse_on_curve(side):
             second = (e.phi(tuple(A(x) + hh * tang)) - 2 * e.phi(x)
                       + e.phi(tuple(A(x) - hh * tang))) / hh ** 2
             kappa = ellipse_curvature(e, t)
-            assert tang @ Hs @ tang == pytest.approx(s * kappa, rel=1e-10)
+            assert tang @ Hs @ tang == pytest.approx(s * kappa, rel=1e-4)
             assert second == pytest.approx(s * kappa, rel=1e-4)
             assert tang @ fd_hess(e.phi, x, hh) @ tang == pytest.approx(s * kappa, rel=1e-4)
 
 
-@pytest.mark.xfail(strict=False, reason="Ellipse.hess returns Hess(rho)/|grad rho|, not the "
-                   "Hessian of phi: only the tangent-tangent block is exact on the curve; the "
-                   "normal-tangent and normal-normal entries differ from those of phi "
-                   "(e.g. a=0.3, b=0.1, t=0.5: n^T hess t = 7.04 vs 0, n^T hess n = 7.90 vs "
-                   "-7.90 [1/m])")
 @pytest.mark.parametrize("side", ["outside", "inside"])
 def test_ellipse_full_hessian_on_curve(side):
     e = Ellipse((0.1, -0.2), (0.3, 0.1), side=side)
@@ -288,7 +283,7 @@ def test_ellipse_with_equal_axes_is_the_circle(side):
                 continue
             assert e.phi(x) == pytest.approx(c.phi(x), rel=1e-12, abs=1e-15)
             np.testing.assert_allclose(e.grad(x), c.grad(x), atol=1e-12)
-            np.testing.assert_allclose(e.hess(x), c.hess(x), rtol=1e-10, atol=1e-10 / r)
+            np.testing.assert_allclose(e.hess(x), c.hess(x), rtol=1e-4, atol=1e-4 / r)
             np.testing.assert_allclose(e.closest_point(x), c.closest_point(x), atol=1e-13)
 
 

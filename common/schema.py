@@ -1,0 +1,130 @@
+"""Every message the processes exchange, defined once, and its one encode/decode pair.
+
+Wire format (little-endian, fixed size per message type):
+
+    header  u16 schema version | u8 message type | u8 flags | u64 run-id hash |
+            i64 tick | u32 sequence number | i64 sender's monotonic send time [ns]
+    payload float64 fields, in the order listed by the message's ``fields`` (units in names)
+
+``Codec.decode`` rejects, with a reason that the receiver counts (never applies): wrong
+size, unknown schema version, wrong message type, another run's id, non-finite numbers and
+values outside each field's physical range.  Control messages (hello / start / done /
+status) are small JSON documents on their own keys and carry no tick.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import struct
+from typing import NamedTuple
+
+SCHEMA_VERSION = 1
+_HEADER = "<HBBQqIq"
+HEADER_SIZE = struct.calcsize(_HEADER)
+
+
+class DecodeError(ValueError):
+    """A rejected message; ``reason`` is one of REASONS."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+REASONS = ("size", "version", "type", "run_id", "non_finite", "range", "stale", "duplicate",
+           "future")
+
+
+def run_hash(run_id: str) -> int:
+    return int.from_bytes(hashlib.blake2b(run_id.encode(), digest_size=8).digest(), "little")
+
+
+class MessageType(NamedTuple):
+    code: int
+    name: str
+    fields: tuple[str, ...]
+    bounds: tuple[float, ...]          # |value| <= bound for each field
+
+
+def _mt(code, name, spec):
+    return MessageType(code, name, tuple(f for f, _ in spec), tuple(float(b) for _, b in spec))
+
+
+# Physical ranges are generous: they catch garbage and unit errors, not control limits.
+JOINT_STATE = _mt(1, "joint_state", [("q_rad_0", 1e3), ("q_rad_1", 1e3)])
+JOINT_COMMAND = _mt(2, "joint_command", [("tau_nm_0", 1e5), ("tau_nm_1", 1e5)])
+MASTER_COMMAND = _mt(3, "master_command", [("x_m_m_0", 100.0), ("x_m_m_1", 100.0),
+                                           ("xd_m_m_s_0", 1e3), ("xd_m_m_s_1", 1e3),
+                                           ("lambda_sd_n", 1e5)])
+SLAVE_FEEDBACK = _mt(4, "slave_feedback", [("lambda_hat_n", 1e6), ("jhat_0", 1.0 + 1e-9),
+                                           ("jhat_1", 1.0 + 1e-9), ("x_s_m_0", 100.0),
+                                           ("x_s_m_1", 100.0), ("xd_s_m_s_0", 1e3),
+                                           ("xd_s_m_s_1", 1e3)])
+GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_rad_s_0", 1e5),
+                                       ("qd_rad_s_1", 1e5), ("lambda_s_n", 1e7), ("phi_m", 1e3),
+                                       ("contact", 1.0)])
+TYPES = {t.code: t for t in (JOINT_STATE, JOINT_COMMAND, MASTER_COMMAND, SLAVE_FEEDBACK, GROUND_TRUTH)}
+
+
+class Decoded(NamedTuple):
+    tick: int
+    seq: int
+    send_ns: int
+    values: tuple[float, ...]
+
+
+class Codec:
+    """Encoder/decoder of one message type for one run."""
+
+    def __init__(self, mtype: MessageType, run_id: str):
+        self.t = mtype
+        self.run = run_hash(run_id)
+        self.st = struct.Struct(_HEADER + "d" * len(mtype.fields))
+        self.size = self.st.size
+        self._payload = struct.Struct("<" + "d" * len(mtype.fields))
+
+    def encode(self, tick: int, seq: int, send_ns: int, values) -> bytes:
+        if len(values) != len(self.t.fields):
+            raise ValueError(f"{self.t.name}: {len(values)} values for {len(self.t.fields)} fields")
+        for v, f in zip(values, self.t.fields):
+            if not math.isfinite(v):
+                raise ValueError(f"{self.t.name}.{f}: refusing to send non-finite value {v!r}")
+        return self.st.pack(SCHEMA_VERSION, self.t.code, 0, self.run, tick, seq & 0xFFFFFFFF,
+                            send_ns, *values)
+
+    def decode(self, buf: bytes) -> Decoded:
+        if len(buf) != self.size:
+            raise DecodeError("size", f"{self.t.name}: {len(buf)} bytes, expected {self.size}")
+        ver, code, _flags, run, tick, seq, send_ns = struct.unpack_from(_HEADER, buf)
+        if ver != SCHEMA_VERSION:
+            raise DecodeError("version", f"{self.t.name}: schema version {ver}, expected {SCHEMA_VERSION}")
+        if code != self.t.code:
+            raise DecodeError("type", f"message type {code} on a {self.t.name} link")
+        if run != self.run:
+            raise DecodeError("run_id", f"{self.t.name}: message of another run")
+        vals = self._payload.unpack_from(buf, HEADER_SIZE)
+        for v, b, f in zip(vals, self.t.bounds, self.t.fields):
+            if not -b <= v <= b:          # also false for NaN
+                if math.isfinite(v):
+                    raise DecodeError("range", f"{self.t.name}.{f} = {v!r} outside +-{b:g}")
+                raise DecodeError("non_finite", f"{self.t.name}.{f} = {v!r}")
+        return Decoded(tick, seq, send_ns, vals)
+
+
+def encode_control(kind: str, sender: str, run_id: str, **fields) -> bytes:
+    return json.dumps({"v": SCHEMA_VERSION, "kind": kind, "from": sender, "run": run_id, **fields}).encode()
+
+
+def decode_control(buf: bytes, run_id: str) -> dict:
+    try:
+        d = json.loads(buf)
+    except (ValueError, UnicodeDecodeError):
+        raise DecodeError("size", "control message is not JSON") from None
+    if not isinstance(d, dict) or d.get("v") != SCHEMA_VERSION:
+        raise DecodeError("version", f"control message version {d.get('v') if isinstance(d, dict) else '?'}")
+    if d.get("run") != run_id:
+        raise DecodeError("run_id", "control message of another run")
+    if not isinstance(d.get("kind"), str) or not isinstance(d.get("from"), str):
+        raise DecodeError("type", "control message without kind/from")
+    return d
