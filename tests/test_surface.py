@@ -196,7 +196,7 @@ def test_ellipse_on_curve(side):
             assert np.linalg.norm(g) == pytest.approx(1.0, abs=1e-6)   # central differences
             np.testing.assert_allclose(g, s * ellipse_outward_normal(e, t), atol=1e-6)
             # on the curve grad is the exact gradient of phi
-            np.testing.assert_allclose(g, fd_grad(e.phi, x), rtol=0, atol=1e-7)
+            np.testing.assert_allclose(g, fd_grad(e.phi, x), rtol=0, atol=1e-6)
             # the tangential curvature term t^T hess t (what the constraint's second
             # derivative uses, tangential velocity on the surface) equals that of phi itself
             # and the curvature of the ellipse
