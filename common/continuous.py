@@ -10,7 +10,7 @@ arm model (``common.arm.PlanarArm``: H, N = C qd + D qd + g, FK, J, Jdot qd, IK)
 code, never its step functions.  All links have zero delay and the torque is continuous, so
 the differences to the 1 kHz run are the discretisation only.
 
-State (25 scalars, see ``_IDX``):
+State (25 scalars for p = 2; layout in ``ContinuousLoop.sl``):
 
   plant      q_s, qd_s                                     (2), constrained, Baumgarte below
   observer   qhat, q2hat, zhat_1 .. zhat_p                 (13)-(17)
@@ -38,11 +38,17 @@ Algebraic relations evaluated at every instant, in causal order:
                                              + 2 alpha phid + beta^2 phi]
           (Baumgarte; lambda > 0 pushes the tip out of the surface)
 
-Solver: DOP853 (explicit Runge-Kutta of order 8).  The linearised closed loop has its
-fastest modes at a few hundred to ~1e3 1/s (the observer poles at -40 rad/s, K_vs/H_22 ~
-350 1/s, the filter eta = 500 1/s, the Baumgarte poles), i.e. it is *not* stiff at the
-step sizes that rtol = 1e-8 requires anyway (~1e-4 s), so an implicit method would only
-add Jacobian work; ``method="Radau"`` / ``"LSODA"`` may be passed for a second opinion.
+Solver: LSODA (ODEPACK's automatic Adams / BDF switching) by default.  The linearised loop
+(finite-difference Jacobian along the paper run) has its fastest modes at -500 .. -830 1/s
+(eta = 500 1/s, the slave's K_vs/H and K_ps/H modes, the Baumgarte and beta_m poles at
+-100 1/s, the observer at -40 rad/s) next to integrator modes at ~0: mildly stiff.  At
+rtol = 1e-8 an explicit DOP853 takes steps of ~3 ms, i.e. h |lambda_max| ~ 2, already near
+its stability boundary, so an explicit method is partly stability-limited, whereas a fully
+implicit Radau pays for Jacobians it hardly needs.  LSODA needed ~3000 right-hand sides
+for 3 s (DOP853 ~9400, Radau ~9100) and was the most accurate of the three against a
+Radau rtol = 1e-10 solution (|x_s| 2e-11 m, lambda 3e-7 N; DOP853: 2e-10 m, 1.5e-4 N in
+lambda_s at one dense-output sample).  ``method="DOP853"`` / ``"Radau"`` give a second
+opinion (tests/test_continuous.py compares DOP853 with LSODA).
 """
 from __future__ import annotations
 
@@ -68,6 +74,9 @@ EXTRA_COLUMNS = ["q_s_rad_0", "q_s_rad_1", "qd_s_rad_s_0", "qd_s_rad_s_1",
                  "zhat1_0", "zhat1_1", "tau_s_nm_0", "tau_s_nm_1", "q_m_rad_0", "q_m_rad_1",
                  "x_sa_m_0", "x_sa_m_1", "dFbar_s_ns", "dF_vd_ns", "dF_vs_ns", "phi_m",
                  "phi_v_m", "x_d_m_0", "x_d_m_1"]
+
+
+_I2 = np.eye(2)
 
 
 def _inv2(A: np.ndarray) -> np.ndarray:
@@ -150,14 +159,14 @@ class ContinuousLoop:
         J = np.array(Tp.J)
         x_s = np.array(Tp.x)
         N_obs = np.array(arm.terms(tq, tuple(q2hat)).N)  # N(q_s, q2hat)
-        f = np.linalg.solve(J.T, H @ z[0])             # (18): f = J^-T H zhat_1
+        f = _solve2(J.T, H @ z[0])                     # (18): f = J^-T H zhat_1
         lam_hat = math.hypot(f[0], f[1])
         jj = jhat @ jhat
-        Qx = np.eye(2) - np.outer(jhat, jhat) / jj     # Qhat_xs
+        Qx = _I2 - np.outer(jhat, jhat) / jj     # Qhat_xs
         jhat_dot = (self.gamma / (lam_hat + self.eps)) * (Qx @ f)     # (19)
         js = jhat @ J                                   # Jhat_s (21)
         js_pinv = js / (js @ js)
-        Qs = np.eye(2) - np.outer(js_pinv, js)
+        Qs = _I2 - np.outer(js_pinv, js)
 
         # ---- master (ideal): human's intention, force balance, tangential motion
         x_d, xd_d = self.path(t)
@@ -171,7 +180,7 @@ class ContinuousLoop:
         jv = jhat @ Jm                                   # Jhat_v
         jv_pinv = jv / (jv @ jv)
         Pv = np.outer(jv_pinv, jv)
-        Qv = np.eye(2) - Pv
+        Qv = _I2 - Pv
         xd_sa = self.eta * (x_s - x_sa)                 # (27)
         dxv = x_m - x_sa
         phi_v = jhat @ dxv                              # (26) with x_sd = x_m
@@ -234,7 +243,7 @@ class ContinuousLoop:
 
 
 def simulate_continuous(sc, t_end: float, rtol: float = 1e-8, atol: float = 1e-10,
-                        method: str = "DOP853", extra: bool = False) -> dict:
+                        method: str = "LSODA", extra: bool = False) -> dict:
     """Integrate the continuous closed loop over [0, t_end] and sample it at the tick times
     t_k = k * sc.run.period_s, k = 0 .. K-1 with K = round(t_end / period) (the rows a
     reference run of K ticks records).  Returns a dict of numpy arrays with the record's

@@ -40,7 +40,9 @@ Choices, and why
   goes into Zenoh's Rust channel and is pulled by :meth:`Subscription.try_recv` /
   :meth:`Subscription.recv`.  zenoh-python has no timed ``recv``; ``recv(None)`` blocks in
   Rust (lowest latency), ``recv(timeout_s)`` polls ``try_recv`` with short absolute sleeps
-  (``poll_us``, 50 us by default; 1 ms steps after 5 ms of waiting) - never a busy loop.
+  (``poll_us``, 20 us by default, for the first ms; then 200 us; 1 ms after 10 ms) - never
+  a busy loop.  Measured: the timed path costs ~30-70 us more per round trip than
+  ``recv(None)``; a Python-callback handler (GIL on Zenoh's thread) was no better.
 """
 from __future__ import annotations
 
@@ -394,13 +396,14 @@ class Subscription:
     discard older ones.
     """
 
-    __slots__ = ("key", "mode", "depth", "poll_ns", "_sub", "_try", "_recv")
+    __slots__ = ("key", "mode", "depth", "poll_ns", "_sub", "_try", "_recv", "closed")
 
     def __init__(self, key: str, sub: zenoh.Subscriber, mode: str, depth: int, poll_ns: int):
         self.key, self.mode, self.depth, self.poll_ns = key, mode, depth, poll_ns
         self._sub = sub
         self._try = sub.try_recv
         self._recv = sub.recv
+        self.closed = False
 
     def _newest(self, sample):
         tr = self._try
@@ -412,6 +415,8 @@ class Subscription:
 
     def try_recv(self) -> bytes | None:
         """The next sample (fifo) or the newest one (latest), or None; never blocks."""
+        if self.closed:
+            return None
         s = self._try()
         if s is None:
             return None
@@ -423,9 +428,13 @@ class Subscription:
         """Like :meth:`try_recv`, waiting up to ``timeout_s`` seconds; None on timeout.
 
         ``timeout_s=None`` blocks inside Zenoh (fastest wake-up) until a sample arrives or
-        the Bus is closed (then None).  A finite timeout polls with absolute sleeps of
-        ``poll_us`` (1 ms once 5 ms have passed), never a busy loop.
+        the Bus is closed (then None); note that closing only this subscription does *not*
+        wake a thread blocked here (zenoh 1.10.2), closing the Bus does.  A finite timeout polls
+        ``try_recv`` between absolute sleeps: ``poll_us`` apart during the first
+        millisecond, 200 us apart until 10 ms, then 1 ms apart - never a busy loop.
         """
+        if self.closed:
+            return None
         s = self._try()
         if s is None:
             if timeout_s is None:
@@ -445,12 +454,18 @@ class Subscription:
         tr = self._try
         start = monotonic_ns()
         end = start + int(timeout_s * 1e9)
-        fast_until = start + 5_000_000
+        fast_until = start + 1_000_000
+        slow_after = start + 10_000_000
         t = start
         while True:
             if t >= end:
                 return tr()
-            step = self.poll_ns if t < fast_until else 1_000_000
+            if t < fast_until:
+                step = self.poll_ns
+            elif t < slow_after:
+                step = 200_000
+            else:
+                step = 1_000_000
             t = min(t + step, end)
             sleep_until_ns(t)
             s = tr()
@@ -462,11 +477,15 @@ class Subscription:
         """Every sample buffered now, oldest first (also in latest mode)."""
         out = []
         tr = self._try
-        while (s := tr()) is not None:
+        while not self.closed and (s := tr()) is not None:
             out.append(s.payload.to_bytes())
         return out
 
     def close(self) -> None:
+        """Undeclare; later calls return None (see :meth:`recv` about blocked threads)."""
+        if self.closed:
+            return
+        self.closed = True
         try:
             self._sub.undeclare()
         except Exception:
@@ -595,7 +614,7 @@ class Bus:
 
     # -- subscribe --------------------------------------------------------------------
     def subscriber(self, name: str, mode: str = "fifo", depth: int | None = None, *,
-                   backpressure: bool = False, poll_us: int = 50) -> Subscription:
+                   backpressure: bool = False, poll_us: int = 20) -> Subscription:
         """A pull subscription to ``name`` (see :class:`Subscription`).
 
         ``depth`` defaults to 1024 for ``fifo`` and 1 for ``latest``.

@@ -351,3 +351,27 @@ def test_star_connectors_cannot_hear_each_other_but_mesh_can(short_tmp):
     finally:
         for b in buses:
             b.close()
+
+
+def test_close_unblocks_blocking_recv(short_tmp):
+    import threading
+
+    run_id = _run_id("c")
+    ep = default_endpoint(short_tmp, run_id)
+    bus = Bus(run_id, role="listen", endpoints=[ep])
+    try:
+        sub = bus.subscriber("x")
+        other = bus.subscriber("y")
+        other.close()
+        assert other.try_recv() is None and other.recv(0.01) is None and other.recv(None) is None
+        out = []
+        th = threading.Thread(target=lambda: out.append(sub.recv(None)), daemon=True)
+        th.start()
+        time.sleep(0.1)
+    finally:
+        bus.close()
+    th.join(5.0)
+    assert not th.is_alive()
+    assert out == [None]
+    assert bus.closed
+    assert not os.path.exists(ep.split("/", 1)[1])  # zenoh removes its socket file

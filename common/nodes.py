@@ -1,0 +1,163 @@
+"""The three process cores as tick-driven nodes with declared inputs and outputs.
+
+A node says, for tick k, which message it needs on each input link (the stamp, or None)
+and turns those inputs into outputs and a record row.  The same nodes run under the
+lock-step and the real-time runtime (``common.runtime``); the maths inside are the cores
+the reference run uses, on the schedule of ``common.sim``, so a lock-step run reproduces
+the reference record exactly.
+
+Per tick k (N = scenario ticks):
+* plant  k = 0..N : k >= 1 applies tau[k-1-d_sp] over tick k-1 (record row k-1); k < N
+  publishes q[k].
+* slave  k = 0..N-1 : q[k-d_ps], MC[k-d_ms] -> tau[k], FB[k] (record row k).
+* master k = 0..N : k >= 1 consumes FB[k-1-d_sm] for tick k-1 (record row k-1); k < N
+  publishes MC[k].
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from . import schema
+from .system import System
+
+LINKS = {
+    # link: (key name, message type, scenario delay attribute)
+    "joint_state": ("plant/joint_state", schema.JOINT_STATE, "plant_to_slave"),
+    "joint_command": ("slave/joint_command", schema.JOINT_COMMAND, "slave_to_plant"),
+    "master_command": ("master/command", schema.MASTER_COMMAND, "master_to_slave"),
+    "slave_feedback": ("slave/feedback", schema.SLAVE_FEEDBACK, "slave_to_master"),
+}
+NAMES = ("plant", "slave", "master")
+PEERS = {  # who produces each input of a node
+    "joint_state": "plant", "joint_command": "slave", "master_command": "master",
+    "slave_feedback": "slave",
+}
+
+
+class InputSpec(NamedTuple):
+    link: str
+    delay: int
+    initial: tuple      # payload values delivered before the first real message
+    offset: int         # tick k needs the message stamped k - offset - delay
+
+
+class Node:
+    name: str
+    inputs: tuple[InputSpec, ...]
+    outputs: tuple[str, ...]
+    first: int
+    last: int           # inclusive
+
+    def needed(self, k: int):
+        """{link: stamp} of the inputs tick k consumes (stamps < 0 mean the initial value)."""
+        raise NotImplementedError
+
+    def tick(self, k: int, inputs: dict):
+        """-> ({link: payload values}, record row or None)."""
+        raise NotImplementedError
+
+    def columns(self) -> list[str]:
+        raise NotImplementedError
+
+
+def _mc_values(mc):
+    return mc.x_m + mc.xd_m + (mc.lambda_sd,)
+
+
+def _fb_values(fb):
+    return (fb.lambda_hat,) + fb.jhat + fb.x_s + fb.xd_s
+
+
+class PlantNode(Node):
+    name = "plant"
+    outputs = ("joint_state",)
+
+    def __init__(self, s: System):
+        self.s, self.p = s, s.plant
+        self.state = s.initial_states()[0]
+        q_i, mc_i, tau_i, fb_i = s.initial_messages()
+        self.inputs = (InputSpec("joint_command", s.sc.links.slave_to_plant, tuple(tau_i), 1),)
+        self.N = s.sc.run.ticks
+        self.first, self.last = 0, self.N
+        self.dt = s.sc.run.period_s
+
+    def needed(self, k):
+        return {"joint_command": k - 1 - self.inputs[0].delay} if k >= 1 else {}
+
+    def tick(self, k, inputs):
+        row = None
+        if k >= 1:
+            tau = inputs["joint_command"]
+            self.state, truth = self.p.step(self.state, tau)
+            row = (k - 1, (k - 1) * self.dt) + truth + tuple(tau)
+        out = {"joint_state": self.p.measure(self.state)} if k < self.N else {}
+        return out, row
+
+    def columns(self):
+        return self.s.plant_columns()
+
+
+class SlaveNode(Node):
+    name = "slave"
+    outputs = ("joint_command", "slave_feedback")
+
+    def __init__(self, s: System):
+        from slave_proc.controller import MasterCommand
+        self.s, self.c = s, s.slave
+        self._MC = MasterCommand
+        self.state = s.initial_states()[1]
+        q_i, mc_i, tau_i, fb_i = s.initial_messages()
+        L = s.sc.links
+        self.inputs = (InputSpec("joint_state", L.plant_to_slave, tuple(q_i), 0),
+                       InputSpec("master_command", L.master_to_slave, _mc_values(mc_i), 0))
+        self.first, self.last = 0, s.sc.run.ticks - 1
+        self.dt = s.sc.run.period_s
+
+    def needed(self, k):
+        return {"joint_state": k - self.inputs[0].delay, "master_command": k - self.inputs[1].delay}
+
+    def tick(self, k, inputs):
+        m = inputs["master_command"]
+        mc = self._MC((m[0], m[1]), (m[2], m[3]), m[4])
+        q = inputs["joint_state"]
+        self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]), mc)
+        return ({"joint_command": tau, "slave_feedback": _fb_values(fb)}, (k, k * self.dt) + diag)
+
+    def columns(self):
+        return self.c.diag_columns()
+
+
+class MasterNode(Node):
+    name = "master"
+    outputs = ("master_command",)
+
+    def __init__(self, s: System):
+        from slave_proc.controller import SlaveFeedback
+        self.s, self.m = s, s.master
+        self._FB = SlaveFeedback
+        self.state = s.initial_states()[2]
+        q_i, mc_i, tau_i, fb_i = s.initial_messages()
+        self.inputs = (InputSpec("slave_feedback", s.sc.links.slave_to_master, _fb_values(fb_i), 1),)
+        self.N = s.sc.run.ticks
+        self.first, self.last = 0, self.N
+        self.dt = s.sc.run.period_s
+
+    def needed(self, k):
+        return {"slave_feedback": k - 1 - self.inputs[0].delay} if k >= 1 else {}
+
+    def tick(self, k, inputs):
+        row = None
+        if k >= 1:
+            f = inputs["slave_feedback"]
+            fb = self._FB(f[0], (f[1], f[2]), (f[3], f[4]), (f[5], f[6]))
+            self.state, diag = self.m.step(self.state, fb, k - 1)
+            row = (k - 1, (k - 1) * self.dt) + diag
+        out = {"master_command": _mc_values(self.m.output(self.state, k))} if k < self.N else {}
+        return out, row
+
+    def columns(self):
+        return self.m.diag_columns()
+
+
+def make_node(name: str, s: System) -> Node:
+    return {"plant": PlantNode, "slave": SlaveNode, "master": MasterNode}[name](s)

@@ -1,0 +1,99 @@
+"""Command line of one emulator process: ``python -m plant_proc|slave_proc|master_proc``.
+
+    python -m slave_proc --scenario scenarios/paper.toml --run-id demo --out runs/demo \\
+        [--mode lockstep|realtime] [--transport unixsock|tcp] [--endpoint NAME=ENDPOINT ...]
+        [--peer-timeout S] [--join-timeout S] [--sched-fifo PRIO] [--cpu N[,M]]
+
+Exit status: 0 on a complete run, 2 on a bad scenario or command line, 3 when the run
+failed (the message names the cause, e.g. the peer that disappeared).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+from pathlib import Path
+
+from . import config, rtclock
+from .cli import DEFAULT_SCENARIO
+
+
+def parse(name: str, argv=None):
+    p = argparse.ArgumentParser(prog=f"python -m {name}_proc",
+                                description=f"The {name} process of the teleoperation emulator.")
+    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    p.add_argument("--run-id", required=True, help="run id shared by the three processes")
+    p.add_argument("--out", help="run directory (default runs/<run-id>)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock")
+    p.add_argument("--endpoint", action="append", default=[], metavar="NAME=ENDPOINT",
+                   help="listen endpoint of a process (repeat for each); default: derived from the run id")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow non-loopback endpoints (cross-host runs; see README)")
+    p.add_argument("--peer-timeout", type=float, default=30.0,
+                   help="lock-step: seconds to wait for a silent peer (0: forever, for debugging)")
+    p.add_argument("--join-timeout", type=float, default=60.0,
+                   help="seconds to wait for the other processes to join (0: forever)")
+    p.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
+                   help="real-time scheduling SCHED_FIFO with this priority (root); off by default")
+    p.add_argument("--cpu", default="", help="pin to these CPUs, e.g. 1 or 0,1; off by default")
+    p.add_argument("--ticks", type=int, help="override the number of ticks (shortened runs)")
+    return p.parse_args(argv)
+
+
+def main(name: str, argv=None) -> int:
+    args = parse(name, argv)
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        sc = config.load(args.scenario)
+        if args.ticks:
+            import msgspec
+            sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=args.ticks * sc.run.period_s))
+    except config.ScenarioError as e:
+        log(f"{name}: error: {e}")
+        return 2
+    out = Path(args.out or f"runs/{args.run_id}")
+    out.mkdir(parents=True, exist_ok=True)
+    if name == "plant":
+        (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))
+    sched = {"timer_slack_1ns": rtclock.set_timer_slack_ns(1)}
+    if args.sched_fifo:
+        sched["sched_fifo"] = rtclock.set_sched_fifo(args.sched_fifo)
+    if args.cpu:
+        sched["cpu_affinity"] = rtclock.set_cpu_affinity([int(c) for c in args.cpu.split(",")])
+    from .nodes import NAMES, make_node
+    from .runtime import ProcessRunner, RunError
+    from .system import build
+    from .transport import Bus, mesh_endpoints
+    eps = mesh_endpoints(None, args.run_id, NAMES, transport=args.transport)
+    for item in args.endpoint:
+        k, _, v = item.partition("=")
+        if k not in NAMES or not v:
+            log(f"{name}: error: --endpoint expects NAME=ENDPOINT with NAME in {NAMES}, got {item!r}")
+            return 2
+        eps[k] = v
+    # SIGTERM ends the run like Ctrl-C: records are closed, the summary is written
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    runner = None
+    try:
+        bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote)
+        node = make_node(name, build(sc))
+        runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
+                               args.join_timeout, log=log, sched=sched)
+        log(f"{name}: pid {os.getpid()}, run {args.run_id}, {args.mode}, listening on {eps[name]}")
+        summary = runner.run()
+        t = summary["timing"]
+        log(f"{name}: done, {summary['ticks']} ticks in {summary['wall_time_s']:.2f} s; "
+            f"lateness p99 {t['lateness_us'].get('p99', 0):.0f} us, compute p50 {t['compute_us'].get('p50', 0):.0f} us")
+        return 0
+    except RunError as e:
+        log(f"{name}: error: {e}")
+        return 3
+    except ValueError as e:
+        log(f"{name}: error: {e}")
+        return 2
+    finally:
+        if runner is not None:
+            runner.close()

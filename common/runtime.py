@@ -1,0 +1,319 @@
+"""The process shell: one node, one Zenoh session, one clock, lock-step or real time.
+
+The shell owns everything the cores must not: transport, time, validation, recording.
+Per tick it reads the inputs the node needs, validates them (``common.schema``; rejected
+messages are counted per reason and never applied), steps the node, publishes its outputs
+and appends the record row.
+
+* **lock-step**: tick k is computed once every input stamped for it has arrived; the run
+  is deterministic and as fast as the machine allows.  A silent peer is waited for up to
+  ``peer_timeout_s`` (0: forever, for debugging); a peer whose Zenoh session disappears
+  (liveliness token dropped, e.g. killed) ends the run at once with an error naming it.
+* **real-time**: tick k starts at ``epoch + k period + phase`` (absolute
+  ``clock_nanosleep``, no spinning); each input is the freshest message with a stamp not
+  newer than the schedule asks for (so configured link delays apply on top of the real
+  latency); a missing input reuses the last one.  Per tick the timing record keeps the
+  wake-up lateness, the compute time and each input's age in ticks.
+
+Start-up handshake (both modes): every process declares its subscribers, waits until its
+publishers are matched and sends ``hello``; the plant (leader) waits for the others'
+``hello`` and sends ``start`` with the common epoch (monotonic clock: same host).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import schema
+from .nodes import LINKS, NAMES, PEERS, Node
+from .record import Recorder
+from .rtclock import PeriodicTimer, describe_scheduling, monotonic_ns, sleep_until_ns
+
+STATUS_EVERY_S = 0.5
+
+
+class RunError(RuntimeError):
+    """The run cannot continue; the message names the cause (e.g. the missing peer)."""
+
+
+class _Input:
+    """One input link: decoding, per-reason rejection counts, a small reorder buffer."""
+
+    def __init__(self, spec, codec: schema.Codec, sub):
+        self.spec, self.codec, self.sub = spec, codec, sub
+        self.buf: dict[int, tuple] = {}          # stamp -> values (future messages)
+        self.rejected = {r: 0 for r in schema.REASONS}
+        self.last_stamp = -1
+        self.last_values = spec.initial
+        self.received = 0
+        self.latency_ns: list[int] = []          # receive time - send time (same host)
+
+    def _accept(self, raw: bytes, now_ns: int):
+        try:
+            d = self.codec.decode(raw)
+        except schema.DecodeError as e:
+            self.rejected[e.reason] += 1
+            return
+        if d.tick <= self.last_stamp or d.tick in self.buf:
+            self.rejected["duplicate" if d.tick in self.buf or d.tick == self.last_stamp else "stale"] += 1
+            return
+        self.received += 1
+        self.latency_ns.append(now_ns - d.send_ns)
+        self.buf[d.tick] = d.values
+
+    def drain(self):
+        now = monotonic_ns()
+        for raw in self.sub.drain():
+            self._accept(raw, now)
+
+    def wait_for(self, stamp: int, deadline_ns: int | None, dead) -> tuple:
+        """Lock-step: block until the message stamped ``stamp`` has arrived."""
+        while stamp not in self.buf:
+            if dead():
+                raise RunError(f"peer {PEERS[self.spec.link]!r} is gone (its Zenoh session closed)"
+                               f" while tick {stamp} of {self.spec.link} was awaited")
+            if deadline_ns is not None and monotonic_ns() > deadline_ns:
+                raise RunError(f"no {self.spec.link} message for tick {stamp} from peer "
+                               f"{PEERS[self.spec.link]!r} within the peer timeout")
+            raw = self.sub.recv(0.05)
+            if raw is not None:
+                self._accept(raw, monotonic_ns())
+                self.drain()
+        v = self.buf.pop(stamp)
+        for s in [s for s in self.buf if s < stamp]:
+            del self.buf[s]
+        self.last_stamp, self.last_values = stamp, v
+        return v
+
+    def freshest(self, stamp: int) -> tuple[tuple, int]:
+        """Real time: the newest message stamped <= ``stamp``, else the last one used.
+        Returns (values, age in ticks)."""
+        self.drain()
+        best = max((s for s in self.buf if s <= stamp), default=None)
+        if best is not None:
+            self.last_stamp, self.last_values = best, self.buf[best]
+            for s in [s for s in self.buf if s <= best]:
+                del self.buf[s]
+        return self.last_values, stamp - self.last_stamp
+
+
+class ProcessRunner:
+    def __init__(self, node: Node, sc, run_id: str, run_dir: Path, mode: str, bus,
+                 peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
+                 phase: float | None = None, log=print, sched: dict | None = None):
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
+        self.node, self.sc, self.run_id, self.dir = node, sc, run_id, Path(run_dir)
+        self.mode, self.bus, self.log = mode, bus, log
+        self.peer_timeout_s, self.join_timeout_s = peer_timeout_s, join_timeout_s
+        self.period_ns = int(round(sc.run.period_s * 1e9))
+        # the slave runs half a period after plant and master, so that in real time the
+        # state of tick k and the master command of tick k have arrived when it computes
+        self.phase = (0.5 if node.name == "slave" else 0.0) if phase is None else phase
+        self.sched = sched or {}
+        self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
+                                   | {n for n in NAMES if n != node.name})
+        self._dead: set[str] = set()
+        self._seen_alive: set[str] = set()
+        self._setup()
+
+    # ------------------------------------------------------------------ set-up
+    def _setup(self):
+        bus, n = self.bus, self.node
+        self.inputs = {}
+        for spec in n.inputs:
+            key, mt, _ = LINKS[spec.link]
+            sub = bus.subscriber(key, mode="fifo", depth=4096)
+            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub)
+        self.pubs = {}
+        for link in n.outputs:
+            key, mt, _ = LINKS[link]
+            self.pubs[link] = (bus.publisher(key, congestion="block"), schema.Codec(mt, self.run_id))
+        self.ctl_sub = bus.subscriber("ctl/events", mode="fifo", depth=256)
+        self.ctl_pub = bus.publisher("ctl/events", congestion="block")
+        ses = bus.session
+        self._token = ses.liveliness().declare_token(bus.key(f"alive/{n.name}"))
+        self._alive_sub = ses.liveliness().declare_subscriber(f"{bus.prefix}/alive/*", self._on_alive,
+                                                              history=True)
+
+    def _on_alive(self, sample):
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == __import__("zenoh").SampleKind.DELETE:
+            self._dead.add(name)
+        else:
+            self._seen_alive.add(name)
+            self._dead.discard(name)
+
+    def _ctl(self, kind, **kw):
+        self.ctl_pub(schema.encode_control(kind, self.node.name, self.run_id, **kw))
+
+    def _ctl_events(self):
+        out = []
+        for raw in self.ctl_sub.drain():
+            try:
+                out.append(schema.decode_control(raw, self.run_id))
+            except schema.DecodeError:
+                pass
+        return out
+
+    def handshake(self) -> int:
+        """Wait for the peers; return the common start epoch [ns, monotonic]."""
+        name = self.node.name
+        deadline = None if self.join_timeout_s <= 0 else monotonic_ns() + int(self.join_timeout_s * 1e9)
+        waiting_logged = 0.0
+        hello_from: set[str] = set()
+        last_hello = 0
+        while True:
+            now = monotonic_ns()
+            matched = all(p.matching for p, _ in self.pubs.values()) and self.ctl_pub.matching
+            for ev in self._ctl_events():
+                if ev["kind"] == "hello":
+                    hello_from.add(ev["from"])
+                elif ev["kind"] == "start" and name != "plant":
+                    self.log(f"{name}: start received, mode {ev['mode']}")
+                    if ev["mode"] != self.mode:
+                        raise RunError(f"the plant runs in {ev['mode']} mode, this process in {self.mode}")
+                    return int(ev["epoch_ns"])
+            if matched and now - last_hello > 50_000_000:
+                self._ctl("hello", mode=self.mode)
+                last_hello = now
+            if name == "plant" and matched and hello_from >= set(self.peers_needed):
+                epoch = monotonic_ns() + 200_000_000
+                for _ in range(3):
+                    self._ctl("start", epoch_ns=epoch, mode=self.mode)
+                    sleep_until_ns(monotonic_ns() + 5_000_000)
+                return epoch
+            if deadline is not None and now > deadline:
+                missing = sorted(set(self.peers_needed) - hello_from - self._seen_alive) or \
+                    sorted(set(self.peers_needed) - hello_from)
+                raise RunError(f"{name}: peers {missing} did not join within {self.join_timeout_s:g} s")
+            if time.monotonic() - waiting_logged > 5.0:
+                missing = sorted(set(self.peers_needed) - self._seen_alive)
+                if missing:
+                    self.log(f"{name}: waiting for {', '.join(missing)} to join run {self.run_id}")
+                waiting_logged = time.monotonic()
+            sleep_until_ns(monotonic_ns() + 2_000_000)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> dict:
+        node, dt = self.node, self.sc.run.period_s
+        epoch = self.handshake()
+        rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
+                       {"mode": self.mode, "process": node.name, "run": self.run_id})
+        in_links = list(self.inputs)
+        tcols = ["lateness_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
+        trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks)
+        seq = 0
+        dead = self._dead.__contains__
+        peer_dead = lambda: bool(self._dead & set(self.peers_needed))  # noqa: E731
+        timer = PeriodicTimer(self.period_ns, epoch + int(self.phase * self.period_ns))
+        realtime = self.mode == "realtime"
+        pc = time.perf_counter_ns
+        status_t = time.monotonic()
+        worst_late = 0
+        t_start = time.perf_counter()
+        error = None
+        k = node.first
+        try:
+            if not realtime:
+                sleep_until_ns(epoch)
+            for k in range(node.first, node.last + 1):
+                late = timer.wait(k) if realtime else 0
+                t0 = pc()
+                ages = []
+                inputs = {}
+                for link, stamp in node.needed(k).items():
+                    inp = self.inputs[link]
+                    if stamp < 0:
+                        inputs[link] = inp.spec.initial
+                        ages.append(0)
+                    elif realtime:
+                        v, age = inp.freshest(stamp)
+                        inputs[link] = v
+                        ages.append(age)
+                    else:
+                        dl = None if self.peer_timeout_s <= 0 else monotonic_ns() + int(self.peer_timeout_s * 1e9)
+                        inputs[link] = inp.wait_for(stamp, dl, peer_dead)
+                        ages.append(0)
+                outs, row = node.tick(k, inputs)
+                now = monotonic_ns()
+                for link, vals in outs.items():
+                    pub, codec = self.pubs[link]
+                    pub(codec.encode(k, seq, now, vals))
+                seq += 1
+                if row is not None:
+                    rec.append(row)
+                comp = pc() - t0
+                worst_late = max(worst_late, late)
+                trec.append((k, k * dt, late / 1e3, comp / 1e3) + tuple(
+                    float(a) for a in (ages + [0] * (len(in_links) - len(ages)))))
+                if time.monotonic() - status_t > STATUS_EVERY_S:
+                    status_t = time.monotonic()
+                    el = time.perf_counter() - t_start
+                    self._ctl("status", tick=k, ticks=node.last + 1, rtf=(k * dt) / el if el > 0 else 0.0,
+                              worst_late_us=worst_late / 1e3)
+                    if realtime and peer_dead():
+                        raise RunError(f"peer(s) {sorted(self._dead & set(self.peers_needed))} are gone")
+        except RunError as e:
+            error = str(e)
+        except KeyboardInterrupt:
+            error = "interrupted"
+        finally:
+            rec.close()
+            trec.close()
+        wall = time.perf_counter() - t_start
+        summary = self._summary(k, wall, error)
+        (self.dir / f"meta_{node.name}.json").write_text(json.dumps(summary, indent=1))
+        try:
+            self._ctl("done", ok=error is None, error=error, tick=k)
+        except Exception:
+            pass
+        if error:
+            raise RunError(error)
+        return summary
+
+    def _summary(self, k, wall, error):
+        from .record import read_table, to_arrays
+        t, _ = read_table(self.dir / f"timing_{self.node.name}.arrows")
+        a = to_arrays(t)
+        period_us = self.period_ns / 1e3
+        def pct(v, ps):
+            return {f"p{str(p).replace('.', '')}": float(np.percentile(v, p)) for p in ps} if len(v) else {}
+        late, comp = a.get("lateness_us", np.array([])), a.get("compute_us", np.array([]))
+        timing = {
+            "lateness_us": {**pct(late, (50, 99, 99.9)), "max": float(late.max()) if len(late) else None},
+            "compute_us": {**pct(comp, (50, 99)), "max": float(comp.max()) if len(comp) else None},
+            "overruns": int(np.count_nonzero(late + comp > period_us)) if self.mode == "realtime" else 0,
+            "inputs": {},
+        }
+        for link, inp in self.inputs.items():
+            ages = a.get(f"age_ticks_{link}", np.array([]))
+            ages = ages[ages >= 0] if len(ages) else ages
+            lat = np.array(inp.latency_ns) / 1e3
+            timing["inputs"][link] = {
+                "fresh_input_rate": float(np.mean(ages == 0)) if len(ages) else None,
+                "age_ticks": {"p50": float(np.percentile(ages, 50)) if len(ages) else None,
+                              "p99": float(np.percentile(ages, 99)) if len(ages) else None,
+                              "max": float(ages.max()) if len(ages) else None},
+                "latency_us": {**pct(lat, (50, 99)), "max": float(lat.max()) if len(lat) else None},
+                "received": inp.received,
+                "rejected": {r: c for r, c in inp.rejected.items() if c},
+            }
+        return {"process": self.node.name, "mode": self.mode, "run_id": self.run_id,
+                "last_tick": k, "ticks": self.node.last - self.node.first + 1,
+                "wall_time_s": wall, "error": error, "pid": os.getpid(),
+                "scheduling": {**describe_scheduling(), **self.sched}, "timing": timing}
+
+    def close(self):
+        for h in (self._alive_sub, self._token):
+            try:
+                h.undeclare()
+            except Exception:
+                pass
+        self.bus.close()
