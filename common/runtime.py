@@ -72,19 +72,18 @@ class _Input:
         for raw in self.sub.drain():
             self._accept(raw, now)
 
-    def wait_for(self, stamp: int, deadline_ns: int | None, dead) -> tuple:
-        """Lock-step: block until the message stamped ``stamp`` has arrived."""
+    def wait_for(self, stamp: int, watch: "_Watchdog") -> tuple:
+        """Lock-step: block (inside Zenoh, no polling) until the message stamped ``stamp``
+        has arrived.  The watchdog thread unblocks the wait when the peer disappears or
+        stays silent past the peer timeout."""
         while stamp not in self.buf:
-            if dead():
-                raise RunError(f"peer {PEERS[self.spec.link]!r} is gone (its Zenoh session closed)"
-                               f" while tick {stamp} of {self.spec.link} was awaited")
-            if deadline_ns is not None and monotonic_ns() > deadline_ns:
-                raise RunError(f"no {self.spec.link} message for tick {stamp} from peer "
-                               f"{PEERS[self.spec.link]!r} within the peer timeout")
-            raw = self.sub.recv(0.05)
-            if raw is not None:
-                self._accept(raw, monotonic_ns())
-                self.drain()
+            watch.waiting_since = monotonic_ns()
+            raw = self.sub.recv(None)
+            watch.waiting_since = 0
+            if raw is None or watch.reason:
+                raise RunError(watch.reason or f"input {self.spec.link} closed")
+            self._accept(raw, monotonic_ns())
+            self.drain()
         v = self.buf.pop(stamp)
         for s in [s for s in self.buf if s < stamp]:
             del self.buf[s]
@@ -101,6 +100,36 @@ class _Input:
             for s in [s for s in self.buf if s <= best]:
                 del self.buf[s]
         return self.last_values, stamp - self.last_stamp
+
+
+class _Watchdog(threading.Thread):
+    """Ends a lock-step wait that cannot finish: the awaited peer's Zenoh session closed
+    (liveliness token gone: killed, crashed) or it stayed silent past ``timeout_s``
+    (0: wait forever, for a peer paused in a debugger).  It closes the input
+    subscriptions, which wakes the blocked ``recv``; ``reason`` says why."""
+
+    def __init__(self, runner, timeout_s: float):
+        super().__init__(daemon=True, name="teleop-watchdog")
+        self.r, self.timeout_ns = runner, int(timeout_s * 1e9)
+        self.waiting_since = 0
+        self.reason = ""
+        self.stop = threading.Event()
+
+    def run(self):
+        while not self.stop.wait(0.02):
+            r = self.r
+            gone = sorted(r._dead & set(r.peers_needed))
+            w = self.waiting_since
+            if gone:
+                self.reason = f"peer(s) {gone} gone (Zenoh session closed) during the run"
+            elif self.timeout_ns and w and monotonic_ns() - w > self.timeout_ns:
+                self.reason = (f"no message from the peers within the peer timeout "
+                               f"({self.timeout_ns / 1e9:g} s); last ticks seen: "
+                               + ", ".join(f"{l}={i.last_stamp}" for l, i in r.inputs.items()))
+            if self.reason:
+                for inp in r.inputs.values():
+                    inp.sub.close()
+                return
 
 
 class ProcessRunner:
@@ -204,16 +233,17 @@ class ProcessRunner:
     def run(self) -> dict:
         node, dt = self.node, self.sc.run.period_s
         epoch = self.handshake()
+        realtime = self.mode == "realtime"
         rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
                        {"mode": self.mode, "process": node.name, "run": self.run_id})
         in_links = list(self.inputs)
         tcols = ["lateness_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
         trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks)
         seq = 0
-        dead = self._dead.__contains__
         peer_dead = lambda: bool(self._dead & set(self.peers_needed))  # noqa: E731
+        watch = _Watchdog(self, self.peer_timeout_s if not realtime else 0.0)
+        watch.start()
         timer = PeriodicTimer(self.period_ns, epoch + int(self.phase * self.period_ns))
-        realtime = self.mode == "realtime"
         pc = time.perf_counter_ns
         status_t = time.monotonic()
         worst_late = 0
@@ -238,8 +268,7 @@ class ProcessRunner:
                         inputs[link] = v
                         ages.append(age)
                     else:
-                        dl = None if self.peer_timeout_s <= 0 else monotonic_ns() + int(self.peer_timeout_s * 1e9)
-                        inputs[link] = inp.wait_for(stamp, dl, peer_dead)
+                        inputs[link] = inp.wait_for(stamp, watch)
                         ages.append(0)
                 outs, row = node.tick(k, inputs)
                 now = monotonic_ns()
@@ -265,6 +294,7 @@ class ProcessRunner:
         except KeyboardInterrupt:
             error = "interrupted"
         finally:
+            watch.stop.set()
             rec.close()
             trec.close()
         wall = time.perf_counter() - t_start

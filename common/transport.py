@@ -200,7 +200,7 @@ def default_endpoint(
     if transport != "unixsock":
         raise ValueError(f"unknown transport {transport!r} (use 'unixsock' or 'tcp')")
     safe_run, safe_name = _SAFE.sub("_", run_id), _SAFE.sub("_", name)
-    base = tempfile.gettempdir() if run_dir_or_tmp is None else os.fspath(run_dir_or_tmp)
+    base = os.fspath(run_dir_or_tmp) if run_dir_or_tmp else tempfile.gettempdir()
     base = os.path.abspath(base)
     path = os.path.join(base, f"teleop-{safe_run}-{safe_name}.sock")
     if len(os.fsencode(path)) > SUN_PATH_MAX:

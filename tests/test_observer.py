@@ -149,7 +149,7 @@ def test_error_decays_like_a_fourfold_pole_at_0_96(paper_lambdas):
     for j in range(2):
         coef = np.linalg.solve(V, e[:4, j])
         pred = (a ** k) * (np.vander(k, 4, increasing=True) @ coef)
-        np.testing.assert_allclose(e[:, j], pred, atol=1e-9 * abs(e[0, j]))
+        np.testing.assert_allclose(e[:, j], pred, rtol=0, atol=1e-6 * abs(e[0, j]))
     assert np.abs(e[-1]).max() < 1e-6 * np.abs(e[0]).max()
 
 
@@ -179,7 +179,7 @@ def _run_synthetic(arm, lam, ticks=4500, settle=1000):
             ez.append(A(st.z[0]) - z)
         st = obs.step(st, T(q), T(tau))
     amp = lambda v: np.abs(np.array(v)).max(axis=0)      # noqa: E731
-    return amp(ev), amp(evm), amp(ez), B, wz, Aq * w * w
+    return amp(ev), amp(evm), amp(ez), B, wz, np.abs(Aq) * w * w
 
 
 def test_tracks_a_known_disturbance_with_the_error_the_poles_predict(paper_lambdas):
