@@ -19,6 +19,23 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 
 
+_warm = False
+
+
+def _warm_up():
+    """pyarrow initialises lazily: the first batch written in a process costs ~0.3 s,
+    which must not land inside a 1 kHz loop.  Pay it once, off-line, at construction."""
+    global _warm
+    if _warm:
+        return
+    sch = pa.schema([pa.field("tick", pa.int64()), pa.field("v", pa.float64())])
+    sink = pa.BufferOutputStream()
+    with ipc.new_stream(sink, sch) as w:
+        w.write_batch(pa.record_batch([pa.array(np.zeros(2, dtype=np.int64)), pa.array(np.zeros(2))],
+                                      schema=sch))
+    _warm = True
+
+
 class Recorder:
     def __init__(self, path: str | Path, columns: list[str], flush_ticks: int = 100,
                  metadata: dict[str, str] | None = None):
@@ -29,6 +46,7 @@ class Recorder:
         fields = [pa.field("tick", pa.int64())] + [pa.field(c, pa.float64()) for c in self.columns[1:]]
         self.schema = pa.schema(fields, metadata=metadata or {})
         self.path = Path(path)
+        _warm_up()
         self._sink = pa.OSFile(str(self.path), "wb")
         self._w = ipc.new_stream(self._sink, self.schema)
         self._rows: list[tuple] = []

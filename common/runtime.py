@@ -213,7 +213,7 @@ class ProcessRunner:
                 self._ctl("hello", mode=self.mode)
                 last_hello = now
             if name == "plant" and matched and hello_from >= set(self.peers_needed):
-                epoch = monotonic_ns() + 200_000_000
+                epoch = monotonic_ns() + 300_000_000
                 for _ in range(3):
                     self._ctl("start", epoch_ns=epoch, mode=self.mode)
                     sleep_until_ns(monotonic_ns() + 5_000_000)
@@ -232,13 +232,13 @@ class ProcessRunner:
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
         node, dt = self.node, self.sc.run.period_s
-        epoch = self.handshake()
-        realtime = self.mode == "realtime"
         rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
                        {"mode": self.mode, "process": node.name, "run": self.run_id})
         in_links = list(self.inputs)
-        tcols = ["lateness_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
+        tcols = ["lateness_us", "wait_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
         trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks)
+        epoch = self.handshake()
+        realtime = self.mode == "realtime"
         seq = 0
         peer_dead = lambda: bool(self._dead & set(self.peers_needed))  # noqa: E731
         watch = _Watchdog(self, self.peer_timeout_s if not realtime else 0.0)
@@ -270,6 +270,7 @@ class ProcessRunner:
                     else:
                         inputs[link] = inp.wait_for(stamp, watch)
                         ages.append(0)
+                t1 = pc()
                 outs, row = node.tick(k, inputs)
                 now = monotonic_ns()
                 for link, vals in outs.items():
@@ -278,9 +279,10 @@ class ProcessRunner:
                 seq += 1
                 if row is not None:
                     rec.append(row)
-                comp = pc() - t0
+                t2 = pc()
+                comp = t2 - t1
                 worst_late = max(worst_late, late)
-                trec.append((k, k * dt, late / 1e3, comp / 1e3) + tuple(
+                trec.append((k, k * dt, late / 1e3, (t1 - t0) / 1e3, comp / 1e3) + tuple(
                     float(a) for a in (ages + [0] * (len(in_links) - len(ages)))))
                 if time.monotonic() - status_t > STATUS_EVERY_S:
                     status_t = time.monotonic()
@@ -292,7 +294,11 @@ class ProcessRunner:
         except RunError as e:
             error = str(e)
         except KeyboardInterrupt:
-            error = "interrupted"
+            error = "interrupted (SIGINT/SIGTERM)"
+        except Exception as e:  # a bug or a non-finite state: stop cleanly, keep the records
+            import traceback
+            self.log(traceback.format_exc())
+            error = f"{type(e).__name__} at tick {k}: {e}"
         finally:
             watch.stop.set()
             rec.close()
@@ -316,9 +322,11 @@ class ProcessRunner:
         def pct(v, ps):
             return {f"p{str(p).replace('.', '')}": float(np.percentile(v, p)) for p in ps} if len(v) else {}
         late, comp = a.get("lateness_us", np.array([])), a.get("compute_us", np.array([]))
+        wait = a.get("wait_us", np.array([]))
         timing = {
             "lateness_us": {**pct(late, (50, 99, 99.9)), "max": float(late.max()) if len(late) else None},
             "compute_us": {**pct(comp, (50, 99)), "max": float(comp.max()) if len(comp) else None},
+            "input_wait_us": {**pct(wait, (50, 99)), "max": float(wait.max()) if len(wait) else None},
             "overruns": int(np.count_nonzero(late + comp > period_us)) if self.mode == "realtime" else 0,
             "inputs": {},
         }

@@ -33,7 +33,10 @@ Choices, and why
   socket buffer is full, DROP or BLOCK.  The receiver therefore must never stop draining
   its socket: subscribers here use a ``RingChannel`` (drops the oldest sample, never blocks
   Zenoh's rx thread) unless ``backpressure=True`` is asked for.  A *frozen* receiving
-  process (SIGSTOP, debugger) still stalls its senders once the socket buffers fill.
+  process (SIGSTOP, debugger) still stalls its senders once the socket buffers fill:
+  measured, a flood of 128 B puts blocked after ~280 samples for as long as the receiver
+  was stopped (3 s).  ``lowlatency=False`` (qos on, tx queue) restores isolation - the same
+  test never blocked a put for more than ~8 ms with DROP - at ~20-40 us more round trip.
 * Priority defaults to ``REAL_TIME``; with qos disabled there is a single lane, so it is
   recorded in the message but does not reorder anything.
 * Subscribers never run Python callbacks on Zenoh's threads (no GIL on the rx path): data

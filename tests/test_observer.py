@@ -230,7 +230,11 @@ def test_known_disturbance_with_friction_matches_linearised_error_model(sc, pape
 def test_static_contact_force_is_recovered_exactly(sc, paper_lambdas):
     """Slave arm at rest pushed on the paper circle with tau = -J_phi^T 10: the plant keeps
     q constant, z1 = H^-1 J_phi^T 10 is constant, and the observer converges to it exactly;
-    (18) then gives lambda_hat = 10 N along the true normal (-0.8, 0.6)."""
+    (18) then gives lambda_hat = 10 N along the true normal (-0.8, 0.6).
+
+    The transient is slower than the -40 rad/s design: in (40) the friction of the model
+    enters as -H^-1 D q2~, and with the paper's light second link H^-1 D ~ 40 /s, which moves
+    the slowest error poles to about -8.7 +- 11.3j rad/s (checked below); hence 3 s."""
     system = build(sc)
     plant, arm = system.plant, system.plant.arm
     q0 = system.q0
@@ -238,17 +242,25 @@ def test_static_contact_force_is_recovered_exactly(sc, paper_lambdas):
     tau = T(-10.0 * j)
     obs = GPIObserver(arm, paper_lambdas, DT)
     ps, st = plant.initial(q0), obs.initial(q0)
-    for _ in range(1500):
+    for _ in range(3000):
         y = plant.measure(ps)
         st = obs.step(st, y, tau)
         ps, _ = plant.step(ps, tau)
     H = A(arm.inertia(q0))
     z1 = np.linalg.solve(H, 10.0 * j)
-    np.testing.assert_allclose(st.z[0], z1, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(st.q2hat, 0.0, atol=1e-7)
+    np.testing.assert_allclose(st.z[0], z1, rtol=1e-9)
+    np.testing.assert_allclose(st.q2hat, 0.0, atol=1e-10)
     lam_hat, f = force_estimate(arm.jacobian(q0), arm.inertia(q0), st.z[0])
-    assert lam_hat == pytest.approx(10.0, rel=1e-5)
-    np.testing.assert_allclose(A(f) / lam_hat, (-0.8, 0.6), atol=1e-6)
+    assert lam_hat == pytest.approx(10.0, rel=1e-9)
+    np.testing.assert_allclose(A(f) / lam_hat, (-0.8, 0.6), atol=1e-9)
+    # the linearised error dynamics with friction, at this q
+    l0, l1, l2, l3 = paper_lambdas
+    D = np.diag(arm.d)
+    I, O = np.eye(2), np.zeros((2, 2))
+    Acl = np.block([[-l3 * I, I, O, O], [-l2 * I, -np.linalg.solve(H, D), I, O],
+                    [-l1 * I, O, O, I], [-l0 * I, O, O, O]])
+    slowest = max(np.linalg.eigvals(Acl).real)
+    assert -10.0 < slowest < -7.0
 
 
 # --------------------------------------------------------------------------- (18)
@@ -261,7 +273,7 @@ def test_force_estimate_matches_numpy():
         L = rng.normal(size=(2, 2))
         H = L @ L.T + 0.1 * np.eye(2)
         z1 = rng.normal(size=2) * 50
-        lam, f = force_estimate(T(map(T, J)), T(map(T, H)), T(z1))
+        lam, f = force_estimate(tuple(map(T, J)), tuple(map(T, H)), T(z1))
         f_ref = np.linalg.solve(J.T, H @ z1)
         np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-12)
         assert lam == pytest.approx(np.linalg.norm(f_ref), rel=1e-9)
