@@ -40,6 +40,8 @@ def parse(name: str, argv=None):
                    help="real-time scheduling SCHED_FIFO with this priority (root); off by default")
     p.add_argument("--cpu", default="", help="pin to these CPUs, e.g. 1 or 0,1; off by default")
     p.add_argument("--ticks", type=int, help="override the number of ticks (shortened runs)")
+    p.add_argument("--viewer", action="store_true",
+                   help="stream to a running rerun viewer (default: write <name>.rrd at the end)")
     return p.parse_args(argv)
 
 

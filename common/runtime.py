@@ -127,8 +127,9 @@ class _Watchdog(threading.Thread):
                                f"({self.timeout_ns / 1e9:g} s); last ticks seen: "
                                + ", ".join(f"{l}={i.last_stamp}" for l, i in r.inputs.items()))
             if self.reason:
-                for inp in r.inputs.values():
-                    inp.sub.close()
+                # closing one subscription does not wake a thread blocked in it (zenoh
+                # 1.10.2); closing the session does
+                r.bus.close()
                 return
 
 

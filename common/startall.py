@@ -1,0 +1,188 @@
+"""``teleop start`` (what ``scripts/start_all.sh`` runs): start plant, slave and master
+with one run id, show live progress, stop everything at the end or on Ctrl-C, report.
+
+Only this command's own children are ever signalled, by process group (each child is
+started in a new session).  Exit status: 0 when all three completed; otherwise non-zero
+with the name of the process that failed first.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .nodes import NAMES
+
+
+def _cmd(name, args, run_id, out, peer_timeout, join_timeout):
+    c = [sys.executable, "-m", f"{name}_proc", "--scenario", str(args.scenario), "--run-id", run_id,
+         "--out", str(out), "--mode", args.mode, "--transport", args.transport,
+         "--peer-timeout", str(peer_timeout), "--join-timeout", str(join_timeout)]
+    if args.ticks:
+        c += ["--ticks", str(args.ticks)]
+    if args.viewer:
+        c += ["--viewer"]
+    if args.sched_fifo:
+        c += ["--sched-fifo", str(args.sched_fifo)]
+    return c
+
+
+def _stop(procs, sig=signal.SIGTERM, grace_s=5.0):
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                pass
+    end = time.monotonic() + grace_s
+    for p in procs.values():
+        try:
+            p.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+
+
+def _progress_bus(run_id, transport):
+    """A connect-only Zenoh session to the three listeners, for status events."""
+    from .transport import Bus, mesh_endpoints
+    eps = mesh_endpoints(None, run_id, NAMES, transport=transport)
+    bus = Bus(run_id, role="connect", endpoints=[], connect=list(eps.values()))
+    return bus, bus.subscriber("ctl/events", mode="fifo", depth=1024)
+
+
+def main(args) -> int:
+    from . import config
+    from .schema import DecodeError, decode_control
+    sc = config.load(args.scenario)           # fail fast on a bad scenario, naming the key
+    run_id = args.run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid() % 10000}"
+    out = Path(args.out or f"runs/{run_id}")
+    out.mkdir(parents=True, exist_ok=True)
+    skip = set(args.except_ or [])
+    bad = skip - set(NAMES)
+    if bad:
+        print(f"start: --except takes one of {', '.join(NAMES)}, got {', '.join(sorted(bad))}", file=sys.stderr)
+        return 2
+    # a process started by hand may sit in a debugger: then nobody times out on silence
+    peer_timeout = 0.0 if skip else args.peer_timeout
+    join_timeout = 0.0 if skip else args.join_timeout
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {}
+    print(f"run {run_id} ({args.mode}) -> {out}", flush=True)
+    interrupted = False
+    failed = None
+    bus = sub = None
+    try:
+        for name in NAMES:
+            cmd = _cmd(name, args, run_id, out, peer_timeout, join_timeout)
+            if name in skip:
+                print(f"not starting {name}; start it by hand (in a debugger or profiler) with:\n  "
+                      + " ".join(shlex.quote(c) for c in cmd), flush=True)
+                continue
+            logs[name] = open(out / f"{name}.log", "w")
+            procs[name] = subprocess.Popen(cmd, stdout=logs[name], stderr=subprocess.STDOUT,
+                                           start_new_session=True, cwd=os.getcwd())
+        try:
+            bus, sub = _progress_bus(run_id, args.transport)
+        except Exception as e:  # progress is a convenience; the run goes on without it
+            print(f"(no live progress: {e})", file=sys.stderr)
+        status: dict[str, dict] = {}
+        started = False
+        last_print = 0.0
+        while True:
+            for name, p in procs.items():
+                rc = p.poll()
+                if rc not in (None, 0) and failed is None:
+                    failed = (name, rc)
+            if failed or all(p.poll() is not None for p in procs.values()):
+                if not skip or failed or all(p.poll() is not None for p in procs.values()):
+                    break
+            if sub is not None:
+                for raw in sub.drain():
+                    try:
+                        ev = decode_control(raw, run_id)
+                    except DecodeError:
+                        continue
+                    if ev["kind"] == "start" and not started:
+                        started = True
+                        print("all three processes ready; running", flush=True)
+                    elif ev["kind"] == "status":
+                        status[ev["from"]] = ev
+            now = time.monotonic()
+            if status and now - last_print > 1.0 and sys.stdout.isatty() or (status and now - last_print > 5.0):
+                last_print = now
+                ticks = min(s["tick"] for s in status.values())
+                total = max(s["ticks"] for s in status.values())
+                rtf = min(s["rtf"] for s in status.values())
+                worst = max(s["worst_late_us"] for s in status.values())
+                print(f"  tick {ticks}/{total}  {rtf:5.2f}x real time  worst lateness {worst / 1e3:6.2f} ms",
+                      flush=True)
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: stopping the processes", flush=True)
+    finally:
+        _stop(procs)
+        for f in logs.values():
+            f.close()
+        if bus is not None:
+            bus.close()
+    if failed is None:
+        for name, p in procs.items():
+            if p.returncode not in (0, None):
+                failed = (name, p.returncode)
+                break
+    rc = 0
+    if failed:
+        name, code = failed
+        tail = (out / f"{name}.log").read_text().strip().splitlines()[-3:]
+        print(f"start: process {name!r} failed (exit {code}); last lines of {out / (name + '.log')}:",
+              file=sys.stderr)
+        for line in tail:
+            print(f"  {line}", file=sys.stderr)
+        rc = 1
+    elif interrupted:
+        rc = 130
+    write_run_summary(out, args.mode)
+    try:
+        from . import report
+        m = report.report(out, figs=not args.no_figures)
+        from .cli import _print_metrics
+        _print_metrics(m)
+        print(f"metrics: {out / 'metrics.json'}   figures: {out / 'figures'}")
+    except Exception as e:
+        print(f"start: no report: {e}", file=sys.stderr)
+        rc = rc or 1
+    return rc
+
+
+def write_run_summary(out: Path, mode: str):
+    """run.json for ``teleop report``: mode, wall time and the per-process timing objects,
+    and the merged record (``record.arrows``) from the per-process ones."""
+    metas = {}
+    for p in NAMES:
+        f = out / f"meta_{p}.json"
+        if f.exists():
+            metas[p] = json.loads(f.read_text())
+    info = {"mode": mode, "processes": sorted(metas),
+            "wall_time_s": max((m["wall_time_s"] for m in metas.values()), default=None),
+            "timing": {p: m["timing"] for p, m in metas.items()},
+            "errors": {p: m["error"] for p, m in metas.items() if m.get("error")},
+            "scheduling": {p: m.get("scheduling") for p, m in metas.items()}}
+    (out / "run.json").write_text(json.dumps(info, indent=1))
+    parts = [out / f"record_{p}.arrows" for p in NAMES if (out / f"record_{p}.arrows").exists()]
+    if len(parts) == len(NAMES):
+        import pyarrow as pa
+        from .record import merge_on_tick, read_table
+        tabs = [read_table(p)[0] for p in parts]
+        merged = merge_on_tick(tabs)
+        with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:
+            w.write_table(merged)
