@@ -136,7 +136,8 @@ class _Watchdog(threading.Thread):
 class ProcessRunner:
     def __init__(self, node: Node, sc, run_id: str, run_dir: Path, mode: str, bus,
                  peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
-                 phase: float | None = None, log=print, sched: dict | None = None):
+                 phase: float | None = None, log=print, sched: dict | None = None,
+                 link_buses: dict | None = None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.node, self.sc, self.run_id, self.dir = node, sc, run_id, Path(run_dir)
@@ -147,6 +148,9 @@ class ProcessRunner:
         # state of tick k and the master command of tick k have arrived when it computes
         self.phase = (0.5 if node.name == "slave" else 0.0) if phase is None else phase
         self.sched = sched or {}
+        # links carried by another transport than Zenoh (e.g. CAN for the joint I/O): any
+        # object with Bus's publisher(name, congestion=...) / subscriber(name, mode=, depth=)
+        self.link_buses = link_buses or {}
         self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
                                    | {n for n in NAMES if n != node.name})
         self._dead: set[str] = set()
@@ -159,12 +163,13 @@ class ProcessRunner:
         self.inputs = {}
         for spec in n.inputs:
             key, mt, _ = LINKS[spec.link]
-            sub = bus.subscriber(key, mode="fifo", depth=4096)
+            sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
             self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub)
         self.pubs = {}
         for link in n.outputs:
             key, mt, _ = LINKS[link]
-            self.pubs[link] = (bus.publisher(key, congestion="block"), schema.Codec(mt, self.run_id))
+            self.pubs[link] = (self.link_buses.get(link, bus).publisher(key, congestion="block"),
+                               schema.Codec(mt, self.run_id))
         self.ctl_sub = bus.subscriber("ctl/events", mode="fifo", depth=256)
         self.ctl_pub = bus.publisher("ctl/events", congestion="block")
         ses = bus.session
