@@ -130,3 +130,34 @@ def make_all(a: dict, out_dir: str | Path, surface=None, title: str = "") -> lis
     paths.append(out / "fig_gradient_angle.png")
     _save(fig, paths[-1])
     return paths
+
+
+def timing_figure(timing: dict, out_path: str | Path, mode: str = "") -> Path:
+    """Wake-up lateness and compute time per process (histograms, log counts), and the
+    age of each input in ticks.  ``timing`` maps process -> {column: array}."""
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    for name, a in timing.items():
+        if mode == "realtime" and len(a.get("lateness_us", [])):
+            v = np.maximum(a["lateness_us"], 0.1)
+            ax[0].hist(v, bins=np.logspace(-1, 5, 80), histtype="step", label=name)
+        if len(a.get("compute_us", [])):
+            ax[1].hist(np.maximum(a["compute_us"], 0.1), bins=np.logspace(0, 5, 80), histtype="step", label=name)
+        for c in a:
+            if c.startswith("age_ticks_"):
+                vals, counts = np.unique(a[c].astype(int), return_counts=True)
+                ax[2].plot(vals, counts, "o-", ms=3, label=f"{name}: {c[10:]}")
+    ax[0].set_title("wake-up lateness" + ("" if mode == "realtime" else " (real-time mode only)"))
+    ax[0].set_xscale("log")
+    ax[0].set_xlabel("us")
+    ax[1].set_title("compute time per tick")
+    ax[1].set_xscale("log")
+    ax[1].set_xlabel("us")
+    ax[2].set_title("input age (0 = the schedule's message)")
+    ax[2].set_xlabel("ticks")
+    for x in ax:
+        x.set_yscale("log")
+        x.grid(alpha=0.3, which="both")
+        x.legend(fontsize=7)
+    out_path = Path(out_path)
+    _save(fig, out_path)
+    return out_path

@@ -40,8 +40,9 @@ def parse(name: str, argv=None):
                    help="real-time scheduling SCHED_FIFO with this priority (root); off by default")
     p.add_argument("--cpu", default="", help="pin to these CPUs, e.g. 1 or 0,1; off by default")
     p.add_argument("--ticks", type=int, help="override the number of ticks (shortened runs)")
-    p.add_argument("--viewer", action="store_true",
-                   help="stream to a running rerun viewer (default: write <name>.rrd at the end)")
+    p.add_argument("--viewer", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None,
+                   metavar="URL", help="stream to a running rerun viewer (default URL: the local "
+                   "viewer's); without it the process writes <name>.rrd after the run")
     return p.parse_args(argv)
 
 
@@ -83,7 +84,7 @@ def main(name: str, argv=None) -> int:
         bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote)
         node = make_node(name, build(sc))
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
-                               args.join_timeout, log=log, sched=sched)
+                               args.join_timeout, log=log, sched=sched, viewer=args.viewer)
         log(f"{name}: pid {os.getpid()}, run {args.run_id}, {args.mode}, listening on {eps[name]}")
         summary = runner.run()
         t = summary["timing"]

@@ -38,7 +38,7 @@ def _warm_up():
 
 class Recorder:
     def __init__(self, path: str | Path, columns: list[str], flush_ticks: int = 100,
-                 metadata: dict[str, str] | None = None):
+                 metadata: dict[str, str] | None = None, on_flush=None):
         if len(set(columns)) != len(columns):
             dup = sorted({c for c in columns if columns.count(c) > 1})
             raise ValueError(f"duplicate record columns: {dup}")
@@ -52,6 +52,7 @@ class Recorder:
         self._rows: list[tuple] = []
         self.flush_ticks = flush_ticks
         self.rows_written = 0
+        self.on_flush = on_flush      # called with {column: array} of each written batch
 
     def append(self, row: tuple):
         """``row`` = (tick, t_s, *values) in column order."""
@@ -71,6 +72,8 @@ class Recorder:
         arrays = [pa.array(m[:, 0].astype(np.int64))] + [pa.array(m[:, i]) for i in range(1, m.shape[1])]
         self._w.write_batch(pa.record_batch(arrays, schema=self.schema))
         self._sink.flush()
+        if self.on_flush is not None:
+            self.on_flush({c: m[:, i] for i, c in enumerate(self.columns)})
         self.rows_written += len(self._rows)
         self._rows = []
 

@@ -54,4 +54,9 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
     if figs:
         surf = sc.surface.build() if sc is not None else None
         figures.make_all(a, d / "figures", surf, title=f"({m['mode']})")
+        timing = {}
+        for p in sorted(d.glob("timing_*.arrows")):
+            timing[p.stem[len("timing_"):]] = to_arrays(read_table(p)[0])
+        if timing:
+            figures.timing_figure(timing, d / "figures" / "timing.png", m["mode"])
     return m

@@ -137,7 +137,7 @@ class ProcessRunner:
     def __init__(self, node: Node, sc, run_id: str, run_dir: Path, mode: str, bus,
                  peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
                  phase: float | None = None, log=print, sched: dict | None = None,
-                 link_buses: dict | None = None):
+                 link_buses: dict | None = None, viewer: str | None = None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.node, self.sc, self.run_id, self.dir = node, sc, run_id, Path(run_dir)
@@ -151,6 +151,7 @@ class ProcessRunner:
         # links carried by another transport than Zenoh (e.g. CAN for the joint I/O): any
         # object with Bus's publisher(name, congestion=...) / subscriber(name, mode=, depth=)
         self.link_buses = link_buses or {}
+        self.viewer = viewer
         self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
                                    | {n for n in NAMES if n != node.name})
         self._dead: set[str] = set()
@@ -238,11 +239,17 @@ class ProcessRunner:
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
         node, dt = self.node, self.sc.run.period_s
+        live = None
+        if self.viewer:
+            from .viz import RerunLogger
+            live = RerunLogger(node.name, self.run_id, self.sc, connect=self.viewer)
+        hook = live.log_arrays if live else None
         rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
-                       {"mode": self.mode, "process": node.name, "run": self.run_id})
+                       {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook)
         in_links = list(self.inputs)
         tcols = ["lateness_us", "wait_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
-        trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks)
+        trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
+                        on_flush=hook)
         epoch = self.handshake()
         realtime = self.mode == "realtime"
         seq = 0
@@ -316,6 +323,14 @@ class ProcessRunner:
             self._ctl("done", ok=error is None, error=error, tick=k)
         except Exception:
             pass
+        try:                       # the rerun recording, off the real-time path
+            if live is not None:
+                live.close()
+            else:
+                from .viz import export_process
+                export_process(self.dir, node.name, self.run_id, self.sc)
+        except Exception as e:
+            self.log(f"{node.name}: no rerun recording: {e}")
         if error:
             raise RunError(error)
         return summary

@@ -76,6 +76,14 @@ def main(args) -> int:
     join_timeout = 0.0 if skip else args.join_timeout
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
+    if args.viewer:
+        # the viewer is the user's window: started detached, left open after the run
+        try:
+            subprocess.Popen([sys.executable, "-m", "rerun"], start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=open(out / "viewer.log", "w"))
+            time.sleep(1.5)
+        except OSError as e:
+            print(f"start: cannot start the rerun viewer: {e}", file=sys.stderr)
     print(f"run {run_id} ({args.mode}) -> {out}", flush=True)
     interrupted = False
     failed = None
@@ -178,6 +186,13 @@ def write_run_summary(out: Path, mode: str):
             "errors": {p: m["error"] for p, m in metas.items() if m.get("error")},
             "scheduling": {p: m.get("scheduling") for p, m in metas.items()}}
     (out / "run.json").write_text(json.dumps(info, indent=1))
+    rrds = [str(out / f"{p}.rrd") for p in NAMES if (out / f"{p}.rrd").exists()]
+    if len(rrds) > 1:
+        try:
+            subprocess.run([sys.executable, "-m", "rerun", "rrd", "merge", "-o", str(out / "recording.rrd")]
+                           + rrds, check=True, timeout=120, capture_output=True)
+        except (subprocess.SubprocessError, OSError) as e:
+            print(f"start: could not merge the rerun files: {e}", file=sys.stderr)
     parts = [out / f"record_{p}.arrows" for p in NAMES if (out / f"record_{p}.arrows").exists()]
     if len(parts) == len(NAMES):
         import pyarrow as pa

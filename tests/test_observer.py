@@ -9,7 +9,6 @@ steady state at rest against the contact plant; numpy for (18).
 """
 from __future__ import annotations
 
-import math
 import pathlib
 import sys
 

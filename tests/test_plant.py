@@ -28,7 +28,6 @@ from plant_proc.plant import ContactPlant, PlantState  # noqa: E402
 
 PAPER = _ROOT / "scenarios" / "paper.toml"
 DT = 1e-3
-COL = None  # filled lazily: truth column index by name
 
 
 # --------------------------------------------------------------------------- helpers
