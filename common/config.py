@@ -252,6 +252,8 @@ class Scenario(_S, kw_only=True):
             for k in keys:
                 v = getattr(obj, k)
                 _need(len(v) == n, f"{sec}.{k}", f"needs {n} entries (one per joint), got {len(v)}")
+        _need(self.master.k_Fv + self.human.k_Fh > 0, "master.k_Fv",
+              "master.k_Fv + human.k_Fh must be positive (the master's normal force balance)")
         if self.master.arm is not None:
             _need(len(self.master.arm.lengths_m) == n, "master.arm.lengths_m",
                   f"master and slave arms need the same number of joints ({n})")

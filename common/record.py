@@ -39,6 +39,9 @@ def _warm_up():
 class Recorder:
     def __init__(self, path: str | Path, columns: list[str], flush_ticks: int = 100,
                  metadata: dict[str, str] | None = None, on_flush=None):
+        reserved = {"tick", "t_s"} & set(columns)
+        if reserved:
+            raise ValueError(f"record columns {sorted(reserved)} are reserved (written by the recorder)")
         if len(set(columns)) != len(columns):
             dup = sorted({c for c in columns if columns.count(c) > 1})
             raise ValueError(f"duplicate record columns: {dup}")
@@ -110,6 +113,14 @@ def read_table(path: str | Path) -> tuple[pa.Table, bool]:
             except (pa.ArrowInvalid, OSError):
                 complete = False
                 break
+    if complete:
+        # a closed stream ends with the end-of-stream marker; a writer killed between two
+        # flushes leaves a file that ends on a batch boundary without it
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 8))
+            complete = f.read(8) == b"\xff\xff\xff\xff\x00\x00\x00\x00"
     return pa.Table.from_batches(batches, schema=schema), complete
 
 

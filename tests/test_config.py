@@ -300,11 +300,6 @@ def test_load_names_the_file(tmp_path, paper_dict):
     assert issubclass(ScenarioError, ValueError)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "config.Master.k_Fv and config.Human.k_Fh are both NonNeg, so k_Fv = k_Fh = 0 loads; the "
-    "normal force balance then divides by zero and only IdealMaster.__init__ (at build time) "
-    "raises a plain ValueError - the module promises out-of-range numbers are rejected at "
-    "load time with a ScenarioError naming the key"))
 def test_zero_normal_force_balance_gains_are_rejected_at_load(paper_dict):
     d = copy.deepcopy(paper_dict)
     d["master"]["k_Fv"] = 0.0

@@ -113,12 +113,6 @@ def test_not_a_record_is_rejected(tmp_path):
         read_table(q)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "read_table cannot tell a finished record from one whose writer was killed right after a "
-    "flush: such a file ends on a batch boundary without the end-of-stream marker and "
-    "read_table returns complete=True (e.g. 35 rows, flush_ticks=10, file cut at the size "
-    "after the 3rd flush: 30 rows, complete=True); the docstring says a file cut short by a "
-    "killed writer gives complete=False"))
 def test_file_cut_at_a_batch_boundary_is_incomplete(tmp_path):
     p = tmp_path / "r.arrows"
     sizes, full = write(p, 35, 10)
@@ -135,10 +129,6 @@ def test_duplicate_column_names_are_rejected(tmp_path):
     assert "'a'" in str(ei.value) and "'c'" in str(ei.value)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Recorder only checks the given columns for duplicates, not against its own 'tick' and "
-    "'t_s': Recorder(path, ['t_s', 'x']) is accepted and writes a schema with 't_s' twice; "
-    "to_arrays of the read table then raises KeyError 'Field \"t_s\" exists 2 times'"))
 @pytest.mark.parametrize("reserved", ["tick", "t_s"])
 def test_reserved_column_names_are_rejected(reserved, tmp_path):
     with pytest.raises(ValueError):
