@@ -233,6 +233,48 @@ class Links(_S, kw_only=True):
     slave_to_master: Ticks = 0
 
 
+class Jitter(_S, kw_only=True):
+    """Random extra delay per message: none, uniform on [0, max_s], exponential with mean
+    mean_s, or normal (mean_s, std_s) truncated at 0; rounded up to whole ticks."""
+
+    kind: Literal["none", "uniform", "exponential", "normal"] = "none"
+    max_s: NonNeg = 0.0
+    mean_s: NonNeg = 0.0
+    std_s: NonNeg = 0.0
+
+
+class Loss(_S, kw_only=True):
+    """none; bernoulli with probability p; gilbert_elliott: a good and a bad state with
+    transition probabilities per message and a loss probability in each state."""
+
+    kind: Literal["none", "bernoulli", "gilbert_elliott"] = "none"
+    p: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    p_good_to_bad: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    p_bad_to_good: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
+    loss_good: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    loss_bad: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
+
+
+class Channel(_S, kw_only=True):
+    """Emulated channel of one link (on top of its [links] delay); seeded, deterministic."""
+
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 1
+    jitter: Jitter = Jitter()
+    loss: Loss = Loss()
+    duplicate_p: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    reorder: bool = True
+
+    def active(self) -> bool:
+        return self.jitter.kind != "none" or self.loss.kind != "none" or self.duplicate_p > 0
+
+
+class Channels(_S, kw_only=True):
+    plant_to_slave: Channel = Channel()
+    slave_to_plant: Channel = Channel()
+    master_to_slave: Channel = Channel()
+    slave_to_master: Channel = Channel()
+
+
 class Scenario(_S, kw_only=True):
     run: Run = Run()
     arm: Arm
@@ -242,6 +284,7 @@ class Scenario(_S, kw_only=True):
     master: Master
     human: Human
     links: Links = Links()
+    channel: Channels = Channels()
 
     def __post_init__(self):
         n = len(self.arm.lengths_m)

@@ -52,8 +52,9 @@ class Node:
         """{link: stamp} of the inputs tick k consumes (stamps < 0 mean the initial value)."""
         raise NotImplementedError
 
-    def tick(self, k: int, inputs: dict):
-        """-> ({link: payload values}, record row or None)."""
+    def tick(self, k: int, inputs: dict, ages: dict):
+        """-> ({link: payload values}, record row or None).  ``ages[link]`` is the age in
+        ticks of each input (0: the message the schedule asks for; more: stale)."""
         raise NotImplementedError
 
     def columns(self) -> list[str]:
@@ -84,7 +85,7 @@ class PlantNode(Node):
     def needed(self, k):
         return {"joint_command": k - 1 - self.inputs[0].delay} if k >= 1 else {}
 
-    def tick(self, k, inputs):
+    def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
             tau = inputs["joint_command"]
@@ -116,7 +117,7 @@ class SlaveNode(Node):
     def needed(self, k):
         return {"joint_state": k - self.inputs[0].delay, "master_command": k - self.inputs[1].delay}
 
-    def tick(self, k, inputs):
+    def tick(self, k, inputs, ages):
         m = inputs["master_command"]
         mc = self._MC((m[0], m[1]), (m[2], m[3]), m[4])
         q = inputs["joint_state"]
@@ -145,7 +146,7 @@ class MasterNode(Node):
     def needed(self, k):
         return {"slave_feedback": k - 1 - self.inputs[0].delay} if k >= 1 else {}
 
-    def tick(self, k, inputs):
+    def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
             f = inputs["slave_feedback"]

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import schema
+from .channel import ChannelModel, LinkReceiver
 from .nodes import LINKS, NAMES, PEERS, Node
 from .record import Recorder
 from .rtclock import PeriodicTimer, describe_scheduling, monotonic_ns, sleep_until_ns
@@ -43,16 +44,21 @@ class RunError(RuntimeError):
 
 
 class _Input:
-    """One input link: decoding, per-reason rejection counts, a small reorder buffer."""
+    """One input link: decoding, per-reason rejection counts, and the transport-free
+    receiving end (``channel.LinkReceiver``: emulated channel, latest-value semantics)."""
 
-    def __init__(self, spec, codec: schema.Codec, sub):
+    def __init__(self, spec, codec: schema.Codec, sub, model, max_lead: int):
         self.spec, self.codec, self.sub = spec, codec, sub
-        self.buf: dict[int, tuple] = {}          # stamp -> values (future messages)
+        self.rx = LinkReceiver(spec.offset, spec.delay, spec.initial, model)
         self.rejected = {r: 0 for r in schema.REASONS}
-        self.last_stamp = -1
-        self.last_values = spec.initial
         self.received = 0
         self.latency_ns: list[int] = []          # receive time - send time (same host)
+        self.k_now = 0
+        self.max_lead = max_lead
+
+    @property
+    def last_stamp(self):
+        return self.rx.last_stamp
 
     def _accept(self, raw: bytes, now_ns: int):
         try:
@@ -60,23 +66,27 @@ class _Input:
         except schema.DecodeError as e:
             self.rejected[e.reason] += 1
             return
-        if d.tick <= self.last_stamp or d.tick in self.buf:
-            self.rejected["duplicate" if d.tick in self.buf or d.tick == self.last_stamp else "stale"] += 1
+        if d.tick > self.k_now + self.max_lead:
+            self.rejected["future"] += 1
+            return
+        why = self.rx.offer(d.tick, d.values)
+        if why:
+            self.rejected[why] += 1
             return
         self.received += 1
         self.latency_ns.append(now_ns - d.send_ns)
-        self.buf[d.tick] = d.values
 
     def drain(self):
         now = monotonic_ns()
         for raw in self.sub.drain():
             self._accept(raw, now)
 
-    def wait_for(self, stamp: int, watch: "_Watchdog") -> tuple:
+    def wait_for(self, k: int, stamp: int, watch: "_Watchdog") -> tuple[tuple, int]:
         """Lock-step: block (inside Zenoh, no polling) until the message stamped ``stamp``
-        has arrived.  The watchdog thread unblocks the wait when the peer disappears or
-        stays silent past the peer timeout."""
-        while stamp not in self.buf:
+        has arrived, then select the input of tick k.  The watchdog thread unblocks the
+        wait when the peer disappears or stays silent past the peer timeout."""
+        self.k_now = k
+        while self.rx.max_seen < stamp:
             watch.waiting_since = monotonic_ns()
             raw = self.sub.recv(None)
             watch.waiting_since = 0
@@ -84,22 +94,13 @@ class _Input:
                 raise RunError(watch.reason or f"input {self.spec.link} closed")
             self._accept(raw, monotonic_ns())
             self.drain()
-        v = self.buf.pop(stamp)
-        for s in [s for s in self.buf if s < stamp]:
-            del self.buf[s]
-        self.last_stamp, self.last_values = stamp, v
-        return v
+        return self.rx.select(k, stamp)
 
-    def freshest(self, stamp: int) -> tuple[tuple, int]:
-        """Real time: the newest message stamped <= ``stamp``, else the last one used.
-        Returns (values, age in ticks)."""
+    def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
+        """Real time: the newest message usable by tick k, else the last one used."""
+        self.k_now = k
         self.drain()
-        best = max((s for s in self.buf if s <= stamp), default=None)
-        if best is not None:
-            self.last_stamp, self.last_values = best, self.buf[best]
-            for s in [s for s in self.buf if s <= best]:
-                del self.buf[s]
-        return self.last_values, stamp - self.last_stamp
+        return self.rx.select(k, stamp)
 
 
 class _Watchdog(threading.Thread):
@@ -162,10 +163,13 @@ class ProcessRunner:
     def _setup(self):
         bus, n = self.bus, self.node
         self.inputs = {}
+        L = self.sc.links
+        max_lead = 5 + 2 * max(L.plant_to_slave, L.slave_to_plant, L.master_to_slave, L.slave_to_master)
         for spec in n.inputs:
-            key, mt, _ = LINKS[spec.link]
+            key, mt, attr = LINKS[spec.link]
             sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
-            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub)
+            model = ChannelModel(getattr(self.sc.channel, attr), spec.link, self.sc.run.period_s)
+            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead)
         self.pubs = {}
         for link in n.outputs:
             key, mt, _ = LINKS[link]
@@ -269,22 +273,16 @@ class ProcessRunner:
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
                 t0 = pc()
-                ages = []
+                ages = {}
                 inputs = {}
                 for link, stamp in node.needed(k).items():
                     inp = self.inputs[link]
-                    if stamp < 0:
-                        inputs[link] = inp.spec.initial
-                        ages.append(0)
-                    elif realtime:
-                        v, age = inp.freshest(stamp)
-                        inputs[link] = v
-                        ages.append(age)
+                    if realtime:
+                        inputs[link], ages[link] = inp.freshest(k, stamp)
                     else:
-                        inputs[link] = inp.wait_for(stamp, watch)
-                        ages.append(0)
+                        inputs[link], ages[link] = inp.wait_for(k, stamp, watch)
                 t1 = pc()
-                outs, row = node.tick(k, inputs)
+                outs, row = node.tick(k, inputs, ages)
                 now = monotonic_ns()
                 for link, vals in outs.items():
                     pub, codec = self.pubs[link]
@@ -296,7 +294,7 @@ class ProcessRunner:
                 comp = t2 - t1
                 worst_late = max(worst_late, late)
                 trec.append((k, k * dt, late / 1e3, (t1 - t0) / 1e3, comp / 1e3) + tuple(
-                    float(a) for a in (ages + [0] * (len(in_links) - len(ages)))))
+                    float(ages.get(l, -1)) for l in in_links))
                 if time.monotonic() - status_t > STATUS_EVERY_S:
                     status_t = time.monotonic()
                     el = time.perf_counter() - t_start
@@ -363,6 +361,8 @@ class ProcessRunner:
                 "latency_us": {**pct(lat, (50, 99)), "max": float(lat.max()) if len(lat) else None},
                 "received": inp.received,
                 "rejected": {r: c for r, c in inp.rejected.items() if c},
+                "channel": {"lost": inp.rx.lost, "duplicated": inp.rx.duplicated,
+                            "superseded": inp.rx.superseded},
             }
         return {"process": self.node.name, "mode": self.mode, "run_id": self.run_id,
                 "last_tick": k, "ticks": self.node.last - self.node.first + 1,

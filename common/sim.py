@@ -8,67 +8,80 @@ Schedule of tick k (docs/model.md, "Tick schedule"):
   5. master: FB[k - d_sm]  ->  state k+1
 Because plant and master outputs depend on their state only, no delay combination can
 form an algebraic loop.  A link of delay d delivers the initial message (``System.
-initial_messages``) during its first d ticks.
+initial_messages``) during its first d ticks.  The order of the nodes within a tick here
+(plant, master, slave) is one valid serialisation of that schedule.
 """
 from __future__ import annotations
 
 import json
 import time
-from collections import deque
 from pathlib import Path
 
+import pyarrow as pa
+
 from . import config
-from .record import Recorder
+from .channel import ChannelModel, LinkReceiver
+from .nodes import LINKS, make_node
+from .record import Recorder, merge_on_tick, read_table
 from .system import build
 
 
-class DelayLine:
-    """A link of fixed delay d ticks: ``pass_through(msg_k)`` returns msg_{k-d}."""
-
-    def __init__(self, delay: int, initial):
-        self.buf = deque([initial] * delay)
-
-    def pass_through(self, msg):
-        self.buf.append(msg)
-        return self.buf.popleft()
-
-
 def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | None = None) -> dict:
+    """Run the three nodes of ``common.nodes`` in one process on the schedule above, with
+    in-memory links that go through the same receiving end (``channel.LinkReceiver``:
+    delays, emulated channel, latest-value semantics) as the multi-process runtime."""
+    import msgspec
+    if ticks is not None:
+        sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))
-    sys_ = build(sc)
-    plant, slave, master = sys_.plant, sys_.slave, sys_.master
-    ps, ss, ms = sys_.initial_states()
-    q_i, mc_i, tau_i, fb_i = sys_.initial_messages()
-    L = sc.links
-    l_ps, l_ms = DelayLine(L.plant_to_slave, q_i), DelayLine(L.master_to_slave, mc_i)
-    l_sp, l_sm = DelayLine(L.slave_to_plant, tau_i), DelayLine(L.slave_to_master, fb_i)
-    cols = sys_.plant_columns() + slave.diag_columns() + master.diag_columns()
-    n_ticks = sc.run.ticks if ticks is None else ticks
-    dt = sc.run.period_s
+    s = build(sc)
+    nodes = [make_node(name, s) for name in ("plant", "master", "slave")]   # order within a tick
+    rx = {}
+    for n in nodes:
+        for spec in n.inputs:
+            attr = LINKS[spec.link][2]
+            rx[spec.link] = LinkReceiver(spec.offset, spec.delay, spec.initial,
+                                         ChannelModel(getattr(sc.channel, attr), spec.link, sc.run.period_s))
+    n_ticks = sc.run.ticks
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=n_ticks, unit="tick", desc="teleop sim", mininterval=0.5)
+    recs = [Recorder(out / f"record_{n.name}.arrows", n.columns(), sc.run.flush_ticks,
+                     {"mode": "reference", "process": n.name, "run": sc.run.name}) for n in nodes]
     t0 = time.perf_counter()
-    with Recorder(out / "record.arrows", cols, sc.run.flush_ticks,
-                  {"mode": "reference", "run": sc.run.name}) as rec:
-        for k in range(n_ticks):
-            y = plant.measure(ps)
-            mc = master.output(ms, k)
-            ss, tau, fb, sdiag = slave.step(ss, l_ps.pass_through(y), l_ms.pass_through(mc))
-            tau_in = l_sp.pass_through(tau)
-            ps, truth = plant.step(ps, tau_in)
-            ms, mdiag = master.step(ms, l_sm.pass_through(fb), k)
-            rec.append((k, k * dt) + truth + tau_in + sdiag + mdiag)
+    try:
+        for k in range(n_ticks + 1):
+            for n, rec in zip(nodes, recs):
+                if k > n.last:
+                    continue
+                inputs, ages = {}, {}
+                for link, stamp in n.needed(k).items():
+                    inputs[link], ages[link] = rx[link].select(k, stamp)
+                outs, row = n.tick(k, inputs, ages)
+                for link, vals in outs.items():
+                    rx[link].offer(k, tuple(vals))
+                if row is not None:
+                    rec.append(row)
             if bar is not None and k % 250 == 249:
                 bar.update(250)
+    finally:
+        for rec in recs:
+            rec.close()
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.update(n_ticks - bar.n)
         bar.close()
+    tabs = [read_table(out / f"record_{n.name}.arrows")[0] for n in nodes]
+    merged = merge_on_tick(tabs)
+    merged = merged.replace_schema_metadata({"mode": "reference", "run": sc.run.name})
+    with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:
+        w.write_table(merged, max_chunksize=sc.run.flush_ticks)
+    for n in nodes:
+        (out / f"record_{n.name}.arrows").unlink()
     info = {"mode": "reference", "ticks": n_ticks, "wall_time_s": wall,
-            "sim_time_s": n_ticks * dt, "realtime_factor": n_ticks * dt / wall}
+            "sim_time_s": n_ticks * sc.run.period_s, "realtime_factor": n_ticks * sc.run.period_s / wall}
     (out / "run.json").write_text(json.dumps(info, indent=1))
     return info

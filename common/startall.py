@@ -200,4 +200,4 @@ def write_run_summary(out: Path, mode: str):
         tabs = [read_table(p)[0] for p in parts]
         merged = merge_on_tick(tabs)
         with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:
-            w.write_table(merged)
+            w.write_table(merged, max_chunksize=100)

@@ -157,10 +157,13 @@ def test_merge_on_tick_is_an_inner_join(tmp_path):
 # --------------------------------------------------------------------------- partial runs in report
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    """300 ticks of the paper scenario (flushed every 100 ticks)."""
+    """300 ticks of the paper scenario (flushed every 100 ticks), stopped early: its
+    scenario.json is the full 10 s scenario, as a run that died after 300 ticks leaves."""
+    import json as _json
     d = tmp_path_factory.mktemp("short")
     sc = config.load(PAPER)
     sim.run_reference(sc, d, progress=False, ticks=300)
+    (d / "scenario.json").write_text(_json.dumps(config.to_dict(sc)))
     return d
 
 

@@ -1,0 +1,511 @@
+"""Three emulator processes (plant, slave, master) over Zenoh on loopback.
+
+* lock-step runs equal the in-process reference run bit for bit (also with link delays);
+* the wire schema round-trips and rejects malformed messages with the right reason;
+* two runs with different run ids at the same time do not hear each other;
+* a killed process ends its peers' runs with an error naming it, records stay readable;
+* a process started later joins the run;
+* a real-time run writes its timing summary.
+
+No assertion on wall-clock time: timeouts only keep a broken run from hanging the suite.
+Every process is started in its own session and killed by process group in a finally.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from common import config, schema  # noqa: E402
+from common.compare import diff_runs  # noqa: E402
+from common.nodes import LINKS, NAMES  # noqa: E402
+from common.record import read_table, to_arrays  # noqa: E402
+from common.report import load_run  # noqa: E402
+from common.sim import run_reference  # noqa: E402
+from common.system import build  # noqa: E402
+from common.transport import mesh_endpoints  # noqa: E402
+
+PAPER = ROOT / "scenarios" / "paper.toml"
+TICKS = 1500          # shortened paper scenario for the bit-exact comparisons
+SHORT = 1000          # shorter still where six processes share two cores
+RUN_TIMEOUT_S = 120   # generous: only there so that a broken run cannot hang the suite
+INPUTS = {"plant": ["joint_command"], "slave": ["joint_state", "master_command"],
+          "master": ["slave_feedback"]}
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _run_id(tag: str) -> str:
+    return f"tmp{tag}{uuid.uuid4().hex[:8]}"
+
+
+class Procs:
+    """The processes a test started; all killed (by process group) at teardown."""
+
+    def __init__(self):
+        self.procs: list[subprocess.Popen] = []
+        self.files = []
+        self.run_ids: set[str] = set()
+
+    def start(self, name, scenario, run_id, out: Path, mode="lockstep", ticks=TICKS,
+              peer_timeout=60.0, join_timeout=90.0):
+        out.mkdir(parents=True, exist_ok=True)
+        self.run_ids.add(run_id)
+        err = open(out / f"{name}.stderr", "wb")
+        so = open(out / f"{name}.stdout", "wb")
+        self.files += [err, so]
+        cmd = [sys.executable, "-m", f"{name}_proc", "--scenario", str(scenario), "--run-id", run_id,
+               "--out", str(out), "--mode", mode, "--ticks", str(ticks),
+               "--peer-timeout", str(peer_timeout), "--join-timeout", str(join_timeout)]
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=so, stderr=err, stdin=subprocess.DEVNULL,
+                             start_new_session=True)
+        p.name, p.out = name, out
+        self.procs.append(p)
+        return p
+
+    def start_all(self, scenario, run_id, out, **kw):
+        return {n: self.start(n, scenario, run_id, out, **kw) for n in NAMES}
+
+    def close(self):
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+        for p in self.procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                pass
+        for f in self.files:
+            f.close()
+        # unix socket files a killed process could not remove (ours: unique run ids)
+        for rid in self.run_ids:
+            for ep in mesh_endpoints(None, rid, NAMES).values():
+                path = ep.split("/", 1)[1]
+                try:
+                    os.unlink(path)
+                except OSError:
+                    pass
+
+
+@pytest.fixture
+def procs():
+    ps = Procs()
+    try:
+        yield ps
+    finally:
+        ps.close()
+
+
+def _stderr(p) -> str:
+    return (p.out / f"{p.name}.stderr").read_text(errors="replace")
+
+
+def _wait_ok(ps: dict):
+    """Wait for every process; assert each exited 0 (the failure shows its stderr)."""
+    for n, p in ps.items():
+        try:
+            rc = p.wait(RUN_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{n} still running after {RUN_TIMEOUT_S} s; stderr:\n{_stderr(p)}")
+        assert rc == 0, f"{n} exited {rc}; stderr:\n{_stderr(p)}"
+
+
+def _shortened(path, ticks):
+    sc = config.load(path)
+    import msgspec
+    return config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+
+
+_REFS: dict = {}
+
+
+def _reference(scenario, ticks, tmp_path_factory) -> Path:
+    """The in-process reference run of ``scenario`` shortened to ``ticks`` (cached)."""
+    key = (str(scenario), Path(scenario).read_text(), ticks)
+    if key not in _REFS:
+        out = tmp_path_factory.mktemp("ref")
+        run_reference(_shortened(scenario, ticks), out, progress=False, ticks=ticks)
+        _REFS[key] = out
+    return _REFS[key]
+
+
+def _assert_identical(ref: Path, run: Path, scenario, ticks):
+    r = subprocess.run([sys.executable, "-m", "common.cli", "compare", str(ref), str(run), "--atol", "0"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert r.returncode == 0, f"teleop compare exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
+    diffs, n, only = diff_runs(ref, run)
+    assert n == ticks
+    assert only == [], f"signals in only one run: {only}"
+    nonzero = {c: d for c, d in diffs.items() if d != 0.0}
+    assert nonzero == {}, f"signals that differ from the reference: {nonzero}"
+    s = build(_shortened(scenario, ticks))
+    a, complete, _ = load_run(run)
+    assert complete
+    expected = set(s.plant_columns()) | set(s.slave.diag_columns()) | set(s.master.diag_columns())
+    missing = expected - set(a)
+    assert not missing, f"columns missing from the multi-process record: {sorted(missing)}"
+    assert set(diffs) >= expected
+    assert list(a["tick"]) == list(range(ticks))
+    for name in NAMES:
+        meta = json.loads((run / f"meta_{name}.json").read_text())
+        assert meta["error"] is None and meta["mode"] == "lockstep"
+        for link in INPUTS[name]:
+            assert meta["timing"]["inputs"][link]["rejected"] == {}
+
+
+def _scenario_variant(tmp_path: Path, name: str, replacements: dict[str, str]) -> Path:
+    text = PAPER.read_text()
+    for old, new in replacements.items():
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    p = tmp_path / f"{name}.toml"
+    p.write_text(text)
+    config.load(p)     # a broken variant must fail here, not inside a process
+    return p
+
+
+# --------------------------------------------------------------------------- lock-step == reference
+
+def test_lockstep_paper_equals_reference_bit_for_bit(procs, tmp_path, tmp_path_factory):
+    ref = _reference(PAPER, TICKS, tmp_path_factory)
+    run = tmp_path / "mp"
+    _wait_ok(procs.start_all(PAPER, _run_id("eq"), run, ticks=TICKS))
+    _assert_identical(ref, run, PAPER, TICKS)
+
+
+def test_lockstep_with_link_delays_equals_reference(procs, tmp_path, tmp_path_factory):
+    scen = _scenario_variant(tmp_path, "delays", {
+        "plant_to_slave = 0": "plant_to_slave = 1",
+        "slave_to_plant = 0": "slave_to_plant = 1",
+        "master_to_slave = 0": "master_to_slave = 2",
+        "slave_to_master = 0": "slave_to_master = 3"})
+    sc = config.load(scen)
+    assert (sc.links.plant_to_slave, sc.links.slave_to_plant, sc.links.master_to_slave,
+            sc.links.slave_to_master) == (1, 1, 2, 3)
+    ref = _reference(scen, TICKS, tmp_path_factory)
+    # the delays change the run: otherwise this test would prove nothing about them
+    diffs, _, _ = diff_runs(ref, _reference(PAPER, TICKS, tmp_path_factory))
+    assert max(diffs.values()) > 0.0
+    run = tmp_path / "mp"
+    _wait_ok(procs.start_all(scen, _run_id("dl"), run, ticks=TICKS))
+    _assert_identical(ref, run, scen, TICKS)
+
+
+# --------------------------------------------------------------------------- wire schema
+
+RUN = "schema-test-run"
+CODECS = [schema.Codec(t, RUN) for t in schema.TYPES.values()]
+CODEC_IDS = [c.t.name for c in CODECS]
+
+
+def _values(t, frac=0.5):
+    return tuple(b * frac * (-1) ** i for i, b in enumerate(t.bounds))
+
+
+def _raw(codec, values, version=schema.SCHEMA_VERSION, code=None, run=None, tick=7, seq=3, send_ns=11):
+    """Pack a message by hand (bypassing encode's checks)."""
+    return codec.st.pack(version, codec.t.code if code is None else code, 0,
+                         codec.run if run is None else run, tick, seq, send_ns, *values)
+
+
+def test_schema_message_types_are_distinct():
+    assert len({t.code for t in schema.TYPES.values()}) == len(schema.TYPES)
+    assert {mt for _, mt, _ in LINKS.values()} <= set(schema.TYPES.values())
+    for t in schema.TYPES.values():
+        assert len(t.fields) == len(t.bounds) == len(set(t.fields))
+
+
+@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
+def test_schema_round_trip(codec):
+    vals = _values(codec.t)
+    buf = codec.encode(123456, 2**32 + 5, 987654321, vals)
+    assert len(buf) == codec.size == schema.HEADER_SIZE + 8 * len(codec.t.fields)
+    d = codec.decode(buf)
+    assert d == schema.Decoded(123456, 5, 987654321, vals)     # seq wraps at 32 bits
+    # the bounds themselves are accepted
+    edge = tuple(codec.t.bounds)
+    assert codec.decode(codec.encode(0, 0, 0, edge)).values == edge
+    neg = tuple(-b for b in codec.t.bounds)
+    assert codec.decode(codec.encode(-1, 0, -5, neg)).values == neg
+
+
+@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_schema_round_trip_random_values(codec, data):
+    vals = tuple(data.draw(st.floats(-b, b, allow_nan=False, allow_infinity=False))
+                 for b in codec.t.bounds)
+    tick = data.draw(st.integers(-2**63, 2**63 - 1))
+    seq = data.draw(st.integers(0, 2**32 - 1))
+    ns = data.draw(st.integers(-2**63, 2**63 - 1))
+    assert codec.decode(codec.encode(tick, seq, ns, vals)) == schema.Decoded(tick, seq, ns, vals)
+
+
+def _reason(codec, buf):
+    with pytest.raises(schema.DecodeError) as e:
+        codec.decode(buf)
+    assert e.value.reason in schema.REASONS
+    return e.value.reason
+
+
+@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
+def test_schema_rejections_name_the_reason(codec):
+    t, vals = codec.t, _values(codec.t)
+    good = codec.encode(1, 1, 1, vals)
+    assert _reason(codec, good[:-1]) == "size"
+    assert _reason(codec, good + b"\0") == "size"
+    assert _reason(codec, b"") == "size"
+    assert _reason(codec, good[:schema.HEADER_SIZE]) == "size"
+    assert _reason(codec, _raw(codec, vals, version=schema.SCHEMA_VERSION + 1)) == "version"
+    assert _reason(codec, _raw(codec, vals, version=0)) == "version"
+    for other in schema.TYPES:
+        if other != t.code:
+            assert _reason(codec, _raw(codec, vals, code=other)) == "type"
+    assert _reason(codec, _raw(codec, vals, code=255)) == "type"
+    assert _reason(codec, _raw(codec, vals, run=schema.run_hash(RUN + "-other"))) == "run_id"
+    assert _reason(schema.Codec(t, RUN + "-other"), good) == "run_id"
+    # a message of another type with the same size is a type error, not garbage
+    for o in CODECS:
+        if o.t.code != t.code and o.size == codec.size:
+            assert _reason(codec, o.encode(1, 1, 1, _values(o.t))) == "type"
+    for i, b in enumerate(t.bounds):
+        for bad, why in ((math.nan, "non_finite"), (math.inf, "non_finite"), (-math.inf, "non_finite"),
+                         (b * 1.5, "range"), (-b * 1.5, "range"), (math.nextafter(b, math.inf), "range"),
+                         (1e308, "range")):
+            v = list(vals)
+            v[i] = bad
+            assert _reason(codec, _raw(codec, v)) == why, (t.fields[i], bad)
+    # the checks come in a fixed order: size, version, type, run, values
+    assert _reason(codec, _raw(codec, [math.nan] * len(vals), version=9, code=255, run=1)) == "version"
+    assert _reason(codec, _raw(codec, [math.nan] * len(vals), code=255, run=1)) == "type"
+    assert _reason(codec, _raw(codec, [math.nan] * len(vals), run=1)) == "run_id"
+
+
+@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
+def test_schema_encode_refuses_bad_values(codec):
+    vals = list(_values(codec.t))
+    for bad in (math.nan, math.inf, -math.inf):
+        v = list(vals)
+        v[-1] = bad
+        with pytest.raises(ValueError, match="non-finite"):
+            codec.encode(0, 0, 0, v)
+    with pytest.raises(ValueError):
+        codec.encode(0, 0, 0, vals + [0.0])
+    with pytest.raises(ValueError):
+        codec.encode(0, 0, 0, vals[:-1])
+
+
+def test_schema_control_messages():
+    for kind, kw in [("hello", {"mode": "lockstep"}), ("start", {"epoch_ns": 123, "mode": "realtime"}),
+                     ("status", {"tick": 5, "ticks": 10, "rtf": 1.5, "worst_late_us": 3.0}),
+                     ("done", {"ok": False, "error": "x", "tick": 4})]:
+        d = schema.decode_control(schema.encode_control(kind, "slave", RUN, **kw), RUN)
+        assert d == {"v": schema.SCHEMA_VERSION, "kind": kind, "from": "slave", "run": RUN, **kw}
+
+    def reason(buf, run=RUN):
+        with pytest.raises(schema.DecodeError) as e:
+            schema.decode_control(buf, run)
+        return e.value.reason
+
+    hello = schema.encode_control("hello", "plant", RUN, mode="lockstep")
+    assert reason(hello, RUN + "x") == "run_id"
+    assert reason(schema.encode_control("hello", "plant", RUN + "x"), RUN) == "run_id"
+    assert reason(b"not json") == "size"
+    assert reason(b"\xff\xfe\x00") == "size"
+    assert reason(b"") == "size"
+    assert reason(b"[1, 2]") == "version"
+    assert reason(b"42") == "version"
+    assert reason(json.dumps({"v": 2, "kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
+    assert reason(json.dumps({"kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
+    assert reason(json.dumps({"v": 1, "from": "p", "run": RUN}).encode()) == "type"
+    assert reason(json.dumps({"v": 1, "kind": 3, "from": "p", "run": RUN}).encode()) == "type"
+    assert reason(json.dumps({"v": 1, "kind": "hello", "run": RUN}).encode()) == "type"
+
+
+def _decode_any(f, *a):
+    try:
+        f(*a)
+    except schema.DecodeError as e:
+        assert e.reason in schema.REASONS
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_schema_random_bytes_decode_or_raise_decode_error(buf):
+    for c in CODECS:
+        _decode_any(c.decode, buf)
+    _decode_any(schema.decode_control, buf, RUN)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(CODECS), st.data())
+def test_schema_random_bytes_of_the_right_size(codec, data):
+    # right size, then right header with random payload: reaches the value checks
+    _decode_any(codec.decode, data.draw(st.binary(min_size=codec.size, max_size=codec.size)))
+    payload = data.draw(st.binary(min_size=codec.size - schema.HEADER_SIZE,
+                                  max_size=codec.size - schema.HEADER_SIZE))
+    hdr = struct.pack(schema._HEADER, schema.SCHEMA_VERSION, codec.t.code, 0, codec.run, 1, 1, 1)
+    _decode_any(codec.decode, hdr + payload)
+
+
+_json = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+                     lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids,
+                                                                               max_size=4),
+                     max_leaves=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(["v", "kind", "from", "run", "x"]), _json | st.just(RUN) | st.just(1),
+                       max_size=5) | _json)
+def test_schema_random_json_control_decode_or_raise_decode_error(doc):
+    _decode_any(schema.decode_control, json.dumps(doc).encode(), RUN)
+
+
+@pytest.mark.xfail(strict=True, reason="common/schema.py decode_control: json.loads raises RecursionError "
+                   "(not caught: only ValueError/UnicodeDecodeError are) on deeply nested JSON, "
+                   "so a malformed control message escapes as RecursionError instead of DecodeError")
+@pytest.mark.parametrize("buf", [b"[" * 100_000, b'{"a":' * 100_000], ids=["array", "object"])
+def test_schema_deeply_nested_control_is_a_decode_error(buf):
+    with pytest.raises(schema.DecodeError):
+        schema.decode_control(buf, RUN)
+
+
+# --------------------------------------------------------------------------- run-id isolation
+
+def test_two_runs_with_different_run_ids_do_not_hear_each_other(procs, tmp_path, tmp_path_factory):
+    scen_b = _scenario_variant(tmp_path, "force25", {"base_n = 20.0": "base_n = 25.0"})
+    assert config.load(scen_b).human.force.base_n == 25.0
+    ref_a = _reference(PAPER, SHORT, tmp_path_factory)
+    ref_b = _reference(scen_b, SHORT, tmp_path_factory)
+    diffs, _, _ = diff_runs(ref_a, ref_b)
+    assert max(diffs.values()) > 0.0          # the two scenarios give different records
+    run_a, run_b = tmp_path / "a", tmp_path / "b"
+    pa = procs.start_all(PAPER, _run_id("ia"), run_a, ticks=SHORT)
+    pb = procs.start_all(scen_b, _run_id("ib"), run_b, ticks=SHORT)
+    _wait_ok(pa)
+    _wait_ok(pb)
+    _assert_identical(ref_a, run_a, PAPER, SHORT)
+    _assert_identical(ref_b, run_b, scen_b, SHORT)
+
+
+# --------------------------------------------------------------------------- a killed process
+
+def _rows(path):
+    try:
+        return read_table(path)[0].num_rows
+    except (OSError, ValueError):
+        return 0
+
+
+def test_killed_slave_ends_the_run_with_an_error_naming_it(procs, tmp_path):
+    run = tmp_path / "mp"
+    long = 100_000                      # far longer than the test: it is killed mid-run
+    ps = procs.start_all(PAPER, _run_id("kill"), run, ticks=long, peer_timeout=60.0)
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while _rows(run / "record_plant.arrows") < 500:
+        for n, p in ps.items():
+            assert p.poll() is None, f"{n} exited {p.returncode} early:\n{_stderr(p)}"
+        assert time.monotonic() < deadline, "the run did not start"
+        time.sleep(0.1)
+    assert ps["slave"].poll() is None
+    os.kill(ps["slave"].pid, signal.SIGKILL)
+    assert ps["slave"].wait(30) == -signal.SIGKILL
+    for n in ("plant", "master"):
+        try:
+            rc = ps[n].wait(RUN_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{n} did not stop after the slave was killed:\n{_stderr(ps[n])}")
+        err = _stderr(ps[n])
+        assert rc == 3, f"{n} exited {rc}:\n{err}"
+        last = [l for l in err.splitlines() if "error" in l]
+        assert last and "slave" in last[-1], err
+        meta = json.loads((run / f"meta_{n}.json").read_text())
+        assert meta["error"] and "slave" in meta["error"]
+        assert meta["last_tick"] < long
+    sc = config.load(PAPER)
+    for n in NAMES:
+        table, complete = read_table(run / f"record_{n}.arrows")
+        a = to_arrays(table)
+        assert table.num_rows > 0
+        assert list(a["tick"]) == list(range(table.num_rows))
+        if n == "slave":      # killed: whole batches only (it may have lost the last one)
+            assert table.num_rows % sc.run.flush_ticks == 0
+        else:                 # stopped cleanly: the last partial batch is flushed
+            assert complete, n
+    # the records of the survivors are usable: merged, they give the ticks all three kept
+    a, _, _ = load_run(run)
+    assert len(a["tick"]) == min(_rows(run / f"record_{n}.arrows") for n in NAMES)
+
+
+# --------------------------------------------------------------------------- a process started later
+
+def test_process_started_later_joins_the_run(procs, tmp_path, tmp_path_factory):
+    ref = _reference(PAPER, SHORT, tmp_path_factory)
+    run = tmp_path / "mp"
+    rid = _run_id("late")
+    ps = {n: procs.start(n, PAPER, rid, run, ticks=SHORT) for n in ("plant", "master")}
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while not all("listening on" in _stderr(p) for p in ps.values()):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    time.sleep(2.0)
+    for n, p in ps.items():
+        assert p.poll() is None, f"{n} did not wait for the slave:\n{_stderr(p)}"
+    assert "start received" not in _stderr(ps["master"])
+    ps["slave"] = procs.start("slave", PAPER, rid, run, ticks=SHORT)
+    _wait_ok(ps)
+    _assert_identical(ref, run, PAPER, SHORT)
+
+
+# --------------------------------------------------------------------------- real time
+
+def _num(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def test_realtime_run_writes_timing(procs, tmp_path):
+    run = tmp_path / "rt"
+    ticks = 1000
+    _wait_ok(procs.start_all(PAPER, _run_id("rt"), run, mode="realtime", ticks=ticks,
+                             peer_timeout=60.0))
+    for n in NAMES:
+        meta = json.loads((run / f"meta_{n}.json").read_text())
+        assert meta["mode"] == "realtime" and meta["error"] is None and meta["process"] == n
+        t = meta["timing"]
+        for k in ("p50", "p99", "max"):
+            assert _num(t["lateness_us"][k]), (n, k, t["lateness_us"])
+            assert _num(t["compute_us"][k]), (n, k, t["compute_us"])
+        assert isinstance(t["overruns"], int)
+        assert set(t["inputs"]) == set(INPUTS[n])
+        for link, inp in t["inputs"].items():
+            r = inp["fresh_input_rate"]
+            assert _num(r) and 0.0 <= r <= 1.0, (n, link, r)
+            assert set(inp["age_ticks"]) >= {"p50", "p99", "max"}
+            assert all(_num(v) for v in inp["age_ticks"].values()), inp["age_ticks"]
+            assert isinstance(inp["received"], int) and isinstance(inp["rejected"], dict)
+        tim, complete = read_table(run / f"timing_{n}.arrows")
+        assert complete and tim.num_rows == meta["ticks"]
+        cols = set(tim.column_names)
+        assert {"lateness_us", "compute_us"} <= cols
+        assert {f"age_ticks_{l}" for l in INPUTS[n]} <= cols
+    a, complete, _ = load_run(run)
+    assert complete and list(a["tick"]) == list(range(ticks))
