@@ -94,7 +94,8 @@ class BenchConfig:
         if quick:
             c.loop_ticks = c.loop3_ticks = c.cyclictest_loops = 3_000
             c.unix_pings = c.zenoh_pings = 1_000
-            c.emulator_ticks = c.lockstep_ticks = 3_000
+            c.emulator_ticks = 3_000
+            c.lockstep_ticks = 2_000
         return c
 
 
@@ -379,14 +380,14 @@ def message_size() -> int:
 
 def measure_loops(children: Children, ticks: int, phases, tmpdir: str) -> list[dict]:
     """Run ``len(phases)`` bare-loop processes at once on a common epoch; their results."""
-    epoch = rtclock.monotonic_ns() + 1_500_000_000        # time for the interpreters to start
+    epoch = rtclock.monotonic_ns() + 800_000_000          # time for the interpreters to start
     procs, files = [], []
     for i, ph in enumerate(phases):
         f = os.path.join(tmpdir, f"loop-{uuid.uuid4().hex[:8]}-{i}.json")
         files.append(f)
         procs.append(children.bench_child("loop", "--ticks", ticks, "--epoch-ns", epoch,
                                           "--phase", ph, "--result", f, stderr=subprocess.PIPE))
-    limit = time.monotonic() + 1.5 + ticks * PERIOD_NS / 1e9 * 3 + 30
+    limit = time.monotonic() + 0.8 + ticks * PERIOD_NS / 1e9 * 3 + 30
     out = []
     for p, f in zip(procs, files):
         try:
@@ -1136,55 +1137,73 @@ def _flatten(d, path=()):
             yield path + (str(k),), v
 
 
-def _log_bins(arrays, n=80):
-    vals = np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in arrays if len(a)]) \
-        if any(len(a) for a in arrays) else np.array([1.0])
-    hi = max(float(np.nanmax(vals)) * 1.05, 10.0)
-    lo = max(min(float(np.nanmin(vals[vals > 0])) if np.any(vals > 0) else 1.0, hi / 1e6), 0.1)
+def _log_bins(arrays, n=70):
+    """Log-spaced bin edges (µs) covering every array; the first edge is >= 1 µs."""
+    vals = [np.asarray(a, dtype=np.float64).ravel() for a in arrays if len(a)]
+    vals = np.concatenate(vals) if vals else np.array([1.0])
+    vals = vals[np.isfinite(vals)]
+    hi = max(float(vals.max()) * 1.05 if len(vals) else 10.0, 10.0)
+    pos = vals[vals > 0]
+    lo = max(1.0, float(pos.min()) / 1.2 if len(pos) else 1.0)
+    if lo >= hi / 2:
+        lo = hi / 10
     return np.geomspace(lo, hi, n), lo
 
 
-def plot_histograms(out: Path, series: dict[str, dict[str, np.ndarray]], titles: dict[str, str]) -> list[str]:
-    """One PNG per group: overlaid step histograms (log-spaced bins in µs, log counts)."""
+def plot_histograms(out: Path, series: dict, titles: dict[str, str]) -> list[str]:
+    """One PNG per group; a group is {panel: {label: values in µs}} drawn as one subplot
+    per panel with overlaid step histograms (log-spaced bins, log-scale counts)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     files = []
-    for group, named in series.items():
-        named = {k: np.asarray(v, dtype=np.float64) for k, v in named.items() if v is not None and len(v)}
-        if not named:
+    for group, panels in series.items():
+        panels = {pn: {k: np.asarray(v, dtype=np.float64) for k, v in named.items()
+                       if v is not None and len(v)} for pn, named in panels.items()}
+        panels = {pn: named for pn, named in panels.items() if named}
+        if not panels:
             continue
-        bins, lo = _log_bins(list(named.values()))
-        fig, ax = plt.subplots(figsize=(8, 4.5))
-        for label, v in named.items():
-            ax.hist(np.clip(v, lo, None), bins=bins, histtype="step", linewidth=1.3,
-                    label=f"{label} (n={len(v)}, p50 {np.median(v):.0f}, max {v.max():.0f} µs)")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("µs (values below the first bin are counted in it)")
-        ax.set_ylabel("count")
-        ax.set_title(titles.get(group, group))
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
+        bins, lo = _log_bins([v for named in panels.values() for v in named.values()])
+        fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.2 + 2.3 * len(panels)), sharex=True,
+                                 squeeze=False)
+        for ax, (pn, named) in zip(axes[:, 0], panels.items()):
+            for label, v in named.items():
+                counts, _ = np.histogram(np.clip(v, lo, None), bins=bins)
+                ax.stairs(np.where(counts > 0, counts, 0.5), bins, linewidth=1.2, baseline=0.5,
+                          label=f"{label} (n={len(v)}, p50 {np.median(v):.0f}, "
+                                f"p99 {np.percentile(v, 99):.0f}, max {v.max():.0f} µs)")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_ylim(bottom=0.5)
+            ax.set_ylabel("count (log)")
+            if pn:
+                ax.set_title(pn, fontsize=9, loc="left")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right")
+        axes[-1, 0].set_xlabel("µs (log; values below the first bin are counted in it)")
+        fig.suptitle(titles.get(group, group), fontsize=10)
+        fig.subplots_adjust(left=0.09, right=0.98, bottom=0.5 / (2.2 + 2.3 * len(panels)) + 0.05,
+                            top=1 - 0.45 / (2.2 + 2.3 * len(panels)) - 0.02, hspace=0.35)
         name = f"{group}.png"
-        fig.savefig(out / name, dpi=110)
+        fig.savefig(out / name, dpi=100)
         plt.close(fig)
         files.append(name)
     return files
 
 
-def histogram_series(raw_floors: dict, out: Path, emulator: dict) -> tuple[dict, dict]:
+def histogram_series(raw_floors: dict, out: Path) -> tuple[dict, dict]:
+    """The histogram groups from the raw floor arrays and the emulator run directories."""
     series: dict = {}
     titles: dict = {}
 
     def loopv(key):
         r = raw_floors.get(key)
-        if isinstance(r, list):
+        if isinstance(r, list) and r:
             return np.concatenate([np.asarray(x["lateness_ns"]) / 1e3 for x in r])
         return None
 
-    series["floors_loop_lateness"] = {"bare loop alone": loopv("loop_1"), "three loops at once": loopv("loop_3")}
+    series["floors_loop_lateness"] = {"": {"bare loop alone": loopv("loop_1"),
+                                           "three loops at once (pooled)": loopv("loop_3")}}
     titles["floors_loop_lateness"] = "Floor: wake-up lateness of bare 1 kHz loops (PeriodicTimer, slack 1 ns)"
     rt = {}
     if isinstance(raw_floors.get("af_unix"), dict) and "rtt_us" in raw_floors["af_unix"]:
@@ -1192,21 +1211,28 @@ def histogram_series(raw_floors: dict, out: Path, emulator: dict) -> tuple[dict,
     for t, r in (raw_floors.get("zenoh") or {}).items():
         if isinstance(r, dict) and "rtt_us" in r:
             rt[f"Zenoh {t}"] = r["rtt_us"]
-    series["floors_round_trip"] = rt
-    titles["floors_round_trip"] = "Floor: round trip between two Python processes, paced at 1 kHz"
-    for col, title in (("lateness_us", "wake-up lateness"), ("compute_us", "compute time")):
+    series["floors_round_trip"] = {"": rt}
+    titles["floors_round_trip"] = "Floor: round trip between two Python processes, pings paced at 1 kHz"
+    timings = {}
+    for cond in ("realtime_idle", "realtime_load"):
+        d = out / "emulator" / cond
+        for nm in ("plant", "slave", "master"):
+            t = _read_timing(d, nm) if d.exists() else None
+            if t is not None:
+                timings[(cond, nm)] = t
+    for col, title in (("lateness_us", "wake-up lateness"), ("compute_us", "compute time"),
+                       ("wait_us", "input wait (drain) time")):
         g = f"emulator_{col[:-3]}"
-        s = {}
-        for cond in ("realtime_idle", "realtime_load"):
-            d = out / "emulator" / cond
-            for nm in ("plant", "slave", "master"):
-                t = _read_timing(d, nm) if d.exists() else None
-                if t is not None and col in t:
-                    s[f"{nm}, {cond[9:]}"] = t[col]
-        if s and col == "lateness_us" and loopv("loop_3") is not None:
-            s["floor: three bare loops"] = loopv("loop_3")
-        series[g] = s
-        titles[g] = f"Emulator (real time): per-process {title}, idle and under load"
+        panels = {}
+        for nm in ("plant", "slave", "master"):
+            named = {f"{cond[9:]}": timings[(cond, nm)][col] for cond in ("realtime_idle", "realtime_load")
+                     if (cond, nm) in timings and col in timings[(cond, nm)]}
+            if named and col == "lateness_us" and loopv("loop_3") is not None:
+                named["floor: three bare loops"] = loopv("loop_3")
+            if named:
+                panels[nm] = named
+        series[g] = panels
+        titles[g] = f"Emulator, real time: per-process {title}, idle and under load"
     return series, titles
 
 
@@ -1291,7 +1317,7 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
     progress.say("writing bench.json, bench.md, histograms")
     images = []
     try:
-        series, titles = histogram_series(raw, out, em)
+        series, titles = histogram_series(raw, out)
         images = plot_histograms(out, series, titles)
     except Exception as e:  # figures are a convenience
         notes.append(f"histograms failed: {type(e).__name__}: {e}")

@@ -62,6 +62,8 @@ class ChannelModel:
             return False
         if L.kind == "bernoulli":
             return self.u(stamp, 1) < L.p
+        if L.kind == "window":
+            return L.from_tick <= stamp < L.to_tick
         # Gilbert-Elliott: the chain is advanced in stamp order, once per stamp
         while self.ge_next <= stamp:
             s = self.ge_next

@@ -62,6 +62,8 @@ def cmd_bench(args) -> int:
 
 
 def main(argv=None) -> int:
+    import signal
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)       # `teleop compare A B | head` is fine
     p = argparse.ArgumentParser(prog="teleop", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("sim", help="in-process reference run of a scenario")

@@ -245,10 +245,13 @@ class Jitter(_S, kw_only=True):
 
 class Loss(_S, kw_only=True):
     """none; bernoulli with probability p; gilbert_elliott: a good and a bad state with
-    transition probabilities per message and a loss probability in each state."""
+    transition probabilities per message and a loss probability in each state; window:
+    every message stamped in [from_tick, to_tick) (fault injection)."""
 
-    kind: Literal["none", "bernoulli", "gilbert_elliott"] = "none"
+    kind: Literal["none", "bernoulli", "gilbert_elliott", "window"] = "none"
     p: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    from_tick: Annotated[int, msgspec.Meta(ge=0)] = 0     # window: every message stamped
+    to_tick: Annotated[int, msgspec.Meta(ge=0)] = 0       # from_tick <= s < to_tick is lost
     p_good_to_bad: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
     p_bad_to_good: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
     loss_good: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
@@ -275,6 +278,22 @@ class Channels(_S, kw_only=True):
     slave_to_master: Channel = Channel()
 
 
+class Safety(_S, kw_only=True):
+    """Watchdogs and limits (docs/faults.md).  Timeouts count ticks without a new message
+    on the link (its age in ticks); 0 disables a watchdog."""
+
+    plant_command_timeout_ticks: Ticks = 20        # libfranka stops after 20 missed commands
+    plant_brake_damping_nms: NonNeg = 5.0           # safe state: tau = -B qd, until re-armed
+    slave_master_timeout_ticks: Ticks = 100        # hold the pose, ramp lambda_sd to zero
+    slave_force_ramp_s: Pos = 0.5
+    slave_state_timeout_ticks: Ticks = 10          # no joint state: stop commanding
+    master_feedback_timeout_ticks: Ticks = 100     # no feedback: stop rendering force
+    tau_max_nm: list[Pos] = msgspec.field(default_factory=lambda: [50.0, 50.0])   # joint torque limit
+    contact_force_max_n: Pos = 150.0               # protective stop above this lambda_hat
+    speed_max_rad_s: Pos = 3.0                     # protective stop above this |q2hat|
+    stop_damping_nms: NonNeg = 5.0                 # protective stop: tau = -B q2hat
+
+
 class Scenario(_S, kw_only=True):
     run: Run = Run()
     arm: Arm
@@ -285,6 +304,7 @@ class Scenario(_S, kw_only=True):
     human: Human
     links: Links = Links()
     channel: Channels = Channels()
+    safety: Safety = Safety()
 
     def __post_init__(self):
         n = len(self.arm.lengths_m)
@@ -295,6 +315,7 @@ class Scenario(_S, kw_only=True):
             for k in keys:
                 v = getattr(obj, k)
                 _need(len(v) == n, f"{sec}.{k}", f"needs {n} entries (one per joint), got {len(v)}")
+        _need(len(self.safety.tau_max_nm) == n, "safety.tau_max_nm", f"needs {n} entries (one per joint)")
         _need(self.master.k_Fv + self.human.k_Fh > 0, "master.k_Fv",
               "master.k_Fv + human.k_Fh must be positive (the master's normal force balance)")
         if self.master.arm is not None:

@@ -85,17 +85,34 @@ class PlantNode(Node):
     def needed(self, k):
         return {"joint_command": k - 1 - self.inputs[0].delay} if k >= 1 else {}
 
+    safe = False          # latched safe state (brake), cleared only by rearm()
+    safe_since = -1
+
+    def rearm(self):
+        self.safe = False
+
     def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
-            tau = inputs["joint_command"]
+            sf = self.s.sc.safety
+            tmo = sf.plant_command_timeout_ticks
+            if tmo and ages.get("joint_command", 0) >= tmo and not self.safe:
+                self.safe, self.safe_since = True, k - 1
+            if self.safe:                                   # brake: zero torque with damping
+                b = sf.plant_brake_damping_nms
+                tau = tuple(-b * v for v in self.state.qd)
+            else:
+                tau = inputs["joint_command"]
+            lim = sf.tau_max_nm
+            tau = tuple(max(-m, min(m, t)) for t, m in zip(tau, lim))   # drive saturation
             self.state, truth = self.p.step(self.state, tau)
-            row = (k - 1, (k - 1) * self.dt) + truth + tuple(tau)
+            row = (k - 1, (k - 1) * self.dt) + truth + tuple(tau) + (
+                1.0 if self.safe else 0.0, float(ages.get("joint_command", 0)))
         out = {"joint_state": self.p.measure(self.state)} if k < self.N else {}
         return out, row
 
     def columns(self):
-        return self.s.plant_columns()
+        return self.s.plant_columns() + ["plant_safe_state", "age_joint_command_ticks"]
 
 
 class SlaveNode(Node):
@@ -117,15 +134,47 @@ class SlaveNode(Node):
     def needed(self, k):
         return {"joint_state": k - self.inputs[0].delay, "master_command": k - self.inputs[1].delay}
 
+    hold = None           # (x, y, lambda_sd, tick) while the master is silent
+    stopped = ""          # protective stop reason (latched until rearm)
+
+    def rearm(self):
+        self.stopped = ""
+
     def tick(self, k, inputs, ages):
+        sf = self.s.sc.safety
         m = inputs["master_command"]
         mc = self._MC((m[0], m[1]), (m[2], m[3]), m[4])
         q = inputs["joint_state"]
+        age_m, age_q = ages.get("master_command", 0), ages.get("joint_state", 0)
+        if sf.slave_master_timeout_ticks and age_m >= sf.slave_master_timeout_ticks:
+            if self.hold is None:             # hold the slave's pose, ramp the force to zero
+                self.hold = (self.c.arm.fk(q), mc.lambda_sd, k)
+            x_h, f0, k0 = self.hold
+            r = max(0.0, 1.0 - (k - k0) * self.dt / sf.slave_force_ramp_s)
+            mc = self._MC(x_h, (0.0, 0.0), f0 * r)
+        else:
+            self.hold = None
         self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]), mc)
-        return ({"joint_command": tau, "slave_feedback": _fb_values(fb)}, (k, k * self.dt) + diag)
+        if not self.stopped:
+            if fb.lambda_hat > sf.contact_force_max_n:
+                self.stopped = f"contact force estimate {fb.lambda_hat:.1f} N > {sf.contact_force_max_n:g} N"
+            elif max(abs(v) for v in self.state.obs.q2hat) > sf.speed_max_rad_s:
+                self.stopped = f"joint speed estimate above {sf.speed_max_rad_s:g} rad/s"
+        if self.stopped:                      # protective stop: brake on the estimated speed
+            b = sf.stop_damping_nms
+            tau = tuple(-b * v for v in self.state.obs.q2hat)
+        tau = tuple(max(-lim, min(lim, t)) for t, lim in zip(tau, sf.tau_max_nm))
+        outs = {"slave_feedback": _fb_values(fb)}
+        no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
+        if not no_state:                      # no joint state: stop commanding
+            outs["joint_command"] = tau
+        status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
+                  1.0 if self.stopped else 0.0, float(age_q), float(age_m))
+        return outs, (k, k * self.dt) + diag + status
 
     def columns(self):
-        return self.c.diag_columns()
+        return self.c.diag_columns() + ["slave_hold", "slave_no_state", "slave_protective_stop",
+                                        "age_joint_state_ticks", "age_master_command_ticks"]
 
 
 class MasterNode(Node):
@@ -151,13 +200,16 @@ class MasterNode(Node):
         if k >= 1:
             f = inputs["slave_feedback"]
             fb = self._FB(f[0], (f[1], f[2]), (f[3], f[4]), (f[5], f[6]))
-            self.state, diag = self.m.step(self.state, fb, k - 1)
-            row = (k - 1, (k - 1) * self.dt) + diag
+            age = ages.get("slave_feedback", 0)
+            tmo = self.s.sc.safety.master_feedback_timeout_ticks
+            render = not (tmo and age >= tmo)       # no feedback: stop rendering force
+            self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
+            row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
         out = {"master_command": _mc_values(self.m.output(self.state, k))} if k < self.N else {}
         return out, row
 
     def columns(self):
-        return self.m.diag_columns()
+        return self.m.diag_columns() + ["master_feedback_lost", "age_slave_feedback_ticks"]
 
 
 def make_node(name: str, s: System) -> Node:

@@ -108,8 +108,10 @@ class IdealMaster:
         _, _, _, _, _, x, y, J00, J01, J10, J11, _, _ = self.arm.terms2(q0, q1, v0, v1)
         return MasterCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), self.force(k * self.dt))
 
-    def step(self, st: MasterState, fb: SlaveFeedback, k: int):
-        """One tick; returns (state', diagnostics row)."""
+    def step(self, st: MasterState, fb: SlaveFeedback, k: int, render: bool = True):
+        """One tick; returns (state', diagnostics row).  ``render = False`` (no slave
+        feedback: the watchdog's state) renders no force: lambda_v = 0, no virtual surface,
+        the human's law (34) moves the master freely, the force integrals hold."""
         arm, dt = self.arm, self.dt
         t = k * dt
         x_d, (xdd0, xdd1) = self.path(t)
@@ -122,7 +124,7 @@ class IdealMaster:
         lam_hat = fb.lambda_hat
         jx, jy = fb.jhat
         lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
-                 - self.kFih * st.dF_vd) / (self.kFv + self.kFh)
+                 - self.kFih * st.dF_vd) / (self.kFv + self.kFh) if render else 0.0
         q0, q1 = st.q
         _, _, _, _, _, xm, ym, J00, J01, J10, J11, _, _ = arm.terms2(q0, q1, 0.0, 0.0)
         j0, j1 = jx * J00 + jy * J10, jx * J01 + jy * J11              # Jhat_v
@@ -138,8 +140,10 @@ class IdealMaster:
         xs, ys = fb.x_s
         sa0, sa1 = st.x_sa
         v_n = self.eta * (jx * (xs - sa0) + jy * (ys - sa1))          # Jhat xd_sa
-        # (Qhat K_vh + Phat) qd = Qhat r + Jhat^+ v_n
-        p00, p01, p11 = j0 * j0 / jj, j0 * j1 / jj, j1 * j1 / jj
+        # (Qhat K_vh + Phat) qd = Qhat r + Jhat^+ v_n   (no surface: K_vh qd = r)
+        p00, p01, p11 = (j0 * j0 / jj, j0 * j1 / jj, j1 * j1 / jj) if render else (0.0, 0.0, 0.0)
+        if not render:
+            jr = v_n = 0.0
         A00 = kv0 - p00 * kv0 + p00
         A01 = -p01 * kv1 + p01
         A10 = -p01 * kv0 + p01
@@ -152,7 +156,7 @@ class IdealMaster:
         n0, n1 = q0 + dt * u0, q1 + dt * u1
         fa = self.fa
         sa0n, sa1n = sa0 + fa * (xs - sa0), sa1 + fa * (ys - sa1)
-        for _ in range(2):                                             # pin to the virtual surface
+        for _ in range(2 if render else 0):                            # pin to the virtual surface
             _, _, _, _, _, xn, yn, K00, K01, K10, K11, _, _ = arm.terms2(n0, n1, 0.0, 0.0)
             phi = jx * (xn - sa0n) + jy * (yn - sa1n)
             g0, g1 = jx * K00 + jy * K10, jx * K01 + jy * K11
@@ -166,8 +170,9 @@ class IdealMaster:
         jh = (j0 * h0 + j1 * h1) / jj
         fh = self.kFh * (lam_v - lam_sd) + self.kFih * st.dF_vd
         tau_h = (h0 - j0 * jh + j0 * fh, h1 - j1 * jh + j1 * fh)
+        g = dt if render else 0.0
         new = MasterState((n0, n1), ((n0 - q0) / dt, (n1 - q1) / dt), (ie0 + dt * e0, ie1 + dt * e1),
-                          st.dF_vd + dt * (lam_v - lam_sd), st.dF_vs + dt * (lam_v - lam_hat),
+                          st.dF_vd + g * (lam_v - lam_sd), st.dF_vs + g * (lam_v - lam_hat),
                           (sa0n, sa1n))
         diag = (x_d + q_d + st.q + (xm, ym, lam_sd, lam_v, st.dF_vd, st.dF_vs, sa0, sa1, phi_v)
                 + tau_h + (lam_hat, jx, jy, xs, ys))
