@@ -85,6 +85,7 @@ class BenchConfig:
     load_procs: int = 1
     scenario: str = str(DEFAULT_SCENARIO)
     run_emulator: bool = True
+    keep_rrd: bool = False            # keep the emulator runs' rerun recordings (*.rrd)
 
     @classmethod
     def for_mode(cls, quick: bool, scenario: str | None = None) -> "BenchConfig":
@@ -779,8 +780,7 @@ def summarize_run(run_dir: Path, timings: dict | None = None, metas: dict | None
         res["wall_time_s"] = max(walls)
         res["speed_x_realtime"] = sim_s / max(walls)
         res["wall_per_tick_us"] = max(walls) / min(ticks) * 1e6
-    if realtime:
-        res["loop_latency"] = derive_loop_latency(procs, links)
+    res["loop_latency"] = derive_loop_latency(procs, links)
     return res
 
 
@@ -875,6 +875,9 @@ def measure_emulator(cfg: BenchConfig, children: Children, progress: Progress, o
                                     cfg.scenario, progress, ticks * PERIOD_NS / 1e9 * (1 if mode == "realtime" else 4))
             res = summarize_run(base / key, mode=mode)
             res["run"] = info
+            if not cfg.keep_rrd:       # rerun recordings (~30 MB a run): not timing data
+                for f in (base / key).glob("*.rrd"):
+                    f.unlink()
             if info["rc"] != 0 or info["timed_out"]:
                 errors.append(f"{key}: teleop start exit {info['rc']}"
                               + (" (timed out)" if info["timed_out"] else "") + f", see {base / key}/start.log")
@@ -926,19 +929,22 @@ def compute_ratios(floors: dict, emulator: dict) -> dict:
     zu = _get(floors, "zenoh_rtt", "unixsock") or {}
     z_rtt, z_ow = zu.get("rtt") or {}, zu.get("one_way_est") or {}
     out: dict = {}
-    for cond in ("realtime_idle", "realtime_load"):
+    for cond in ("realtime_idle", "realtime_load", "lockstep"):
         run = emulator.get(cond)
         if not isinstance(run, dict) or "processes" not in run:
             continue
-        r = {"lateness": {}, "link_latency": {}, "loop_latency": {}}
-        for nm, p in run["processes"].items():
-            lat = p.get("lateness") or {}
-            r["lateness"][nm] = {
-                "p50_vs_bare_loop_p50": ratio(lat.get("p50_us"), loop1.get("p50_us")),
-                "p99_vs_bare_loop_p99": ratio(lat.get("p99_us"), loop1.get("p99_us")),
-                "p99_vs_three_loops_p99": ratio(lat.get("p99_us"), loop3.get("p99_us")),
-                "max_vs_three_loops_max": ratio(lat.get("max_us"), loop3.get("max_us")),
-            }
+        r: dict = {}
+        if cond != "lockstep":
+            r["lateness"] = {}
+            for nm, p in run["processes"].items():
+                lat = p.get("lateness") or {}
+                r["lateness"][nm] = {
+                    "p50_vs_bare_loop_p50": ratio(lat.get("p50_us"), loop1.get("p50_us")),
+                    "p99_vs_bare_loop_p99": ratio(lat.get("p99_us"), loop1.get("p99_us")),
+                    "p99_vs_three_loops_p99": ratio(lat.get("p99_us"), loop3.get("p99_us")),
+                    "max_vs_three_loops_max": ratio(lat.get("max_us"), loop3.get("max_us")),
+                }
+        r["link_latency"] = {}
         for link, l in run.get("links", {}).items():
             lat = l.get("latency") or {}
             r["link_latency"][link] = {
@@ -950,20 +956,18 @@ def compute_ratios(floors: dict, emulator: dict) -> dict:
             "p50_vs_zenoh_rtt_p50": ratio(est.get("p50_us"), z_rtt.get("p50_us")),
             "p99_vs_zenoh_rtt_p99": ratio(est.get("p99_us"), z_rtt.get("p99_us")),
         }
+        if cond == "lockstep":
+            r["wall_per_tick_vs_zenoh_rtt_p50"] = ratio(run.get("wall_per_tick_us"), z_rtt.get("p50_us"))
         out[cond] = r
-    ls = emulator.get("lockstep")
-    if isinstance(ls, dict):
-        out["lockstep"] = {"wall_per_tick_vs_zenoh_rtt_p50": ratio(ls.get("wall_per_tick_us"),
-                                                                    z_rtt.get("p50_us"))}
     zt = _get(floors, "zenoh_rtt", "tcp", "rtt") or {}
     au = _get(floors, "af_unix_rtt", "rtt") or {}
+    ct = _get(floors, "cyclictest", "latency") or {}
     out["floors"] = {
         "three_loops_p99_vs_one_loop_p99": ratio(loop3.get("p99_us"), loop1.get("p99_us")),
         "zenoh_unixsock_rtt_p50_vs_af_unix_rtt_p50": ratio(z_rtt.get("p50_us"), au.get("p50_us")),
         "zenoh_tcp_rtt_p50_vs_unixsock_rtt_p50": ratio(zt.get("p50_us"), z_rtt.get("p50_us")),
+        "bare_loop_p99_vs_cyclictest_p99": ratio(loop1.get("p99_us"), ct.get("p99_us")),
     }
-    ct = _get(floors, "cyclictest", "latency") or {}
-    out["floors"]["bare_loop_p99_vs_cyclictest_p99"] = ratio(loop1.get("p99_us"), ct.get("p99_us"))
     return out
 
 
@@ -1078,25 +1082,34 @@ def render_markdown(bench: dict, images: list[str]) -> str:
             L.append(f"{key}: error {e['error']}")
         elif isinstance(e, dict):
             L.append(f"{key}: {e.get('lost', 0)} lost pings, {e.get('size_bytes')} B, paced at 1 kHz.")
-    for cond in ("realtime_idle", "realtime_load"):
+    for cond in ("realtime_idle", "realtime_load", "lockstep"):
         r = em.get(cond)
         if not isinstance(r, dict):
             continue
-        L += ["", f"## Emulator, {cond.replace('_', ', ')}"
+        rt = cond != "lockstep"
+        title = {"realtime_idle": "real time, idle", "lockstep": "lock-step",
+                 "realtime_load": "real time, under load"}[cond]
+        L += ["", f"## Emulator, {title}"
               + (f" ({r['load']['processes']} CPU-burning process(es))" if r.get("load") else ""), ""]
         if r.get("error"):
             L.append(f"error: {r['error']}")
             continue
         if r.get("errors"):
             L.append(f"errors: {r['errors']}")
-        L += ["| process | ticks | lateness p50 | p99 | p99.9 | max | compute p50 | p99 | max | overruns |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        if not rt:
+            L += [f"{_f(r.get('sim_time_s'), '{:.1f}')} s of simulated time in "
+                  f"{_f(r.get('wall_time_s'), '{:.2f}')} s: **{_f(r.get('speed_x_realtime'), '{:.2f}')}× real "
+                  f"time**, {_f(r.get('wall_per_tick_us'))} µs per tick.", ""]
+        L += ["| process | ticks | lateness p50 | p99 | p99.9 | max | wait p50 | p99 | compute p50 | p99 | max | overruns |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for nm, p in r["processes"].items():
-            la, co = p["lateness"], p["compute"]
+            la, co, wa = (p["lateness"] if rt else empty_latency()), p["compute"], p["input_wait"]
             L.append(f"| {nm} | {p['ticks']} | {_f(la['p50_us'])} | {_f(la['p99_us'])} | {_f(la['p999_us'])} | "
-                     f"{_f(la['max_us'])} | {_f(co['p50_us'])} | {_f(co['p99_us'])} | {_f(co['max_us'])} | "
-                     f"{p['overruns']} ({100 * (p['overrun_rate'] or 0):.1f} %) |")
-        L += ["", "(µs)", "", "| link (receiver) | received | latency p50 µs | p99 µs | max µs | fresh-input rate | age p99 (ticks) |",
+                     f"{_f(la['max_us'])} | {_f(wa['p50_us'])} | {_f(wa['p99_us'])} | {_f(co['p50_us'])} | "
+                     f"{_f(co['p99_us'])} | {_f(co['max_us'])} | "
+                     + (f"{p['overruns']} ({100 * (p['overrun_rate'] or 0):.1f} %) |" if rt else "- |"))
+        L += ["", "(µs" + ("" if rt else "; lock-step has no wake-ups, so no lateness and no overruns") + ")",
+              "", "| link (receiver) | received | latency p50 µs | p99 µs | max µs | fresh-input rate | age p99 (ticks) |",
               "|---|---:|---:|---:|---:|---:|---:|"]
         for link, l in r["links"].items():
             la = l["latency"]
@@ -1107,26 +1120,57 @@ def render_markdown(bench: dict, images: list[str]) -> str:
         est = ll.get("estimate") or {}
         L += ["", f"plant → slave → plant loop latency (derived: joint_state + slave compute + "
               f"joint_command, per percentile): p50 {_f(est.get('p50_us'))} µs, p99 {_f(est.get('p99_us'))} µs, "
-              f"max {_f(est.get('max_us'))} µs; the plant had a fresh torque (computed from the "
-              f"previous tick's state) on {_f(ll.get('plant_fresh_joint_command_rate'), '{:.1%}')} of its ticks."]
-    ls = em.get("lockstep")
-    if isinstance(ls, dict):
-        L += ["", "## Emulator, lock-step", ""]
-        if ls.get("error"):
-            L.append(f"error: {ls['error']}")
-        else:
-            L.append(f"{_f(ls.get('sim_time_s'), '{:.1f}')} s of simulated time in "
-                     f"{_f(ls.get('wall_time_s'), '{:.2f}')} s: {_f(ls.get('speed_x_realtime'), '{:.2f}')}× real "
-                     f"time, {_f(ls.get('wall_per_tick_us'))} µs per tick.")
-    L += ["", "## Ratios (emulator / floor)", "", "| figure | ratio |", "|---|---:|"]
-    for path, v in _flatten(ra):
-        L.append(f"| {' / '.join(path)} | {_f(v, '{:.2f}')} |")
+              f"max {_f(est.get('max_us'))} µs."]
+        if rt:
+            L[-1] += (f" The plant had a fresh torque (computed from the previous tick's state) on "
+                      f"{_f(ll.get('plant_fresh_joint_command_rate'), '{:.1%}')} of its ticks.")
+    L += ["", "## Ratios (emulator / floor)", ""] + render_ratios(ra)
     if images:
         L += ["", "## Histograms", ""] + [f"![{i}]({i})" for i in images]
     notes = run.get("notes") or []
     if notes:
         L += ["", "## Notes", ""] + [f"- {n}" for n in notes]
     return "\n".join(L) + "\n"
+
+
+def render_ratios(ra: dict) -> list[str]:
+    """The ratios as small tables (columns: the emulator runs)."""
+    r2 = lambda v: _f(v, "{:.2f}")  # noqa: E731
+    conds = [c for c in ("realtime_idle", "realtime_load", "lockstep") if c in ra]
+    short = {"realtime_idle": "idle", "realtime_load": "load", "lockstep": "lock-step"}
+    L = []
+    rt = [c for c in conds if "lateness" in ra[c]]
+    if rt:
+        keys = ("p50_vs_bare_loop_p50", "p99_vs_bare_loop_p99", "p99_vs_three_loops_p99",
+                "max_vs_three_loops_max")
+        L += ["Wake-up lateness / bare-loop floor:", "",
+              "| process | " + " | ".join(f"{short[c]}: {k.replace('_vs_', ' / ').replace('_', ' ')}"
+                                         for c in rt for k in keys) + " |",
+              "|---|" + "---:|" * (len(rt) * len(keys))]
+        procs = sorted({p for c in rt for p in ra[c]["lateness"]})
+        for p in procs:
+            L.append(f"| {p} | " + " | ".join(r2(_get(ra, c, "lateness", p, k)) for c in rt for k in keys) + " |")
+        L.append("")
+    keys = ("p50_vs_zenoh_one_way_p50", "p99_vs_zenoh_one_way_p99")
+    links = sorted({lk for c in conds for lk in ra[c].get("link_latency", {})})
+    if links:
+        L += ["Link latency / Zenoh unixsock one way (RTT/2):", "",
+              "| link | " + " | ".join(f"{short[c]} {k[:3]}" for c in conds for k in keys) + " |",
+              "|---|" + "---:|" * (len(conds) * len(keys))]
+        for lk in links:
+            L.append(f"| {lk} | " + " | ".join(r2(_get(ra, c, "link_latency", lk, k)) for c in conds for k in keys) + " |")
+        L.append("")
+    L += ["Loop latency (derived) / Zenoh unixsock round trip:", "",
+          "| | " + " | ".join(short[c] for c in conds) + " |", "|---|" + "---:|" * len(conds)]
+    for k in ("p50_vs_zenoh_rtt_p50", "p99_vs_zenoh_rtt_p99"):
+        L.append(f"| {k.replace('_vs_', ' / ').replace('_', ' ')} | "
+                 + " | ".join(r2(_get(ra, c, "loop_latency", k)) for c in conds) + " |")
+    L.append("")
+    extra = {"lock-step wall time per tick / Zenoh unixsock RTT p50":
+             _get(ra, "lockstep", "wall_per_tick_vs_zenoh_rtt_p50")}
+    extra.update({k.replace("_vs_", " / ").replace("_", " "): v for k, v in (ra.get("floors") or {}).items()})
+    L += ["Other ratios:", "", "| | ratio |", "|---|---:|"] + [f"| {k} | {r2(v)} |" for k, v in extra.items()]
+    return L
 
 
 def _flatten(d, path=()):
@@ -1237,41 +1281,54 @@ def histogram_series(raw_floors: dict, out: Path) -> tuple[dict, dict]:
 
 
 def print_summary(bench: dict, stream=None):
+    """The short stdout table: floors, per-process lateness, loop latency, one line each for
+    links, compute, overruns and the lock-step speed."""
     stream = stream or sys.stdout
     fl, em = bench["floors"], bench["emulator"]
-    rows = [("floor: bare loop lateness", _get(fl, "loop_1", "lateness")),
-            ("floor: three loops lateness", _get(fl, "loop_3", "lateness")),
-            ("floor: cyclictest", _get(fl, "cyclictest", "latency")),
-            ("floor: AF_UNIX RTT", _get(fl, "af_unix_rtt", "rtt"))]
+    pr = lambda *a: print(*a, file=stream)  # noqa: E731
+    rows = [("floors", None), ("  bare 1 kHz loop, lateness", _get(fl, "loop_1", "lateness")),
+            ("  three loops at once, lateness", _get(fl, "loop_3", "lateness")),
+            ("  cyclictest", _get(fl, "cyclictest", "latency")),
+            ("  AF_UNIX round trip", _get(fl, "af_unix_rtt", "rtt"))]
     for t, z in (fl.get("zenoh_rtt") or {}).items():
-        rows.append((f"floor: Zenoh {t} RTT", z.get("rtt") if isinstance(z, dict) else None))
-    for cond in ("realtime_idle", "realtime_load"):
+        rows.append((f"  Zenoh {t} round trip", z.get("rtt") if isinstance(z, dict) else None))
+    names = {"realtime_idle": "real time, idle", "realtime_load": "real time, under load",
+             "lockstep": "lock-step"}
+    for cond in ("realtime_idle", "realtime_load", "lockstep"):
         r = em.get(cond) or {}
         if not r.get("processes"):
             continue
-        c = cond[9:]
-        for nm, p in (r.get("processes") or {}).items():
-            rows.append((f"{c}: {nm} lateness", p["lateness"]))
-            rows.append((f"{c}: {nm} compute", p["compute"]))
-        for link, l in (r.get("links") or {}).items():
-            rows.append((f"{c}: {link} one-way", l["latency"]))
-        rows.append((f"{c}: loop latency (derived)", _get(r, "loop_latency", "estimate")))
-    print(f"{'':34s} {'n':>6s} {'p50':>8s} {'p90':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s}  (µs)", file=stream)
+        rows.append((f"emulator, {names[cond]}", None))
+        if cond != "lockstep":
+            for nm, p in r["processes"].items():
+                rows.append((f"  {nm} lateness", p["lateness"]))
+        rows.append(("  loop latency (derived)", _get(r, "loop_latency", "estimate")))
+    pr(f"{'':34s} {'n':>6s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>7s}  (µs)")
     for name, o in rows:
-        if not is_latency(o):
-            print(f"{name:34s} {'-':>6s}", file=stream)
-            continue
-        print(f"{name:34s} {o['n']:6d} " + " ".join(f"{_f(o[k]):>8s}" for k in LATENCY_KEYS[:-1]), file=stream)
-    for cond in ("realtime_idle", "realtime_load"):
+        if o is None and not name.startswith(" "):
+            pr(name)
+        elif not is_latency(o) or not o["n"]:
+            reason = _get(fl, "cyclictest", "reason") if "cyclictest" in name else None
+            pr(f"{name:34s} {'-':>6s}" + (f"  ({reason})" if reason else ""))
+        else:
+            pr(f"{name:34s} {o['n']:6d} " + " ".join(f"{_f(o[k]):>7s}" for k in LATENCY_KEYS[:-1]))
+    for cond in ("realtime_idle", "realtime_load", "lockstep"):
         r = em.get(cond) or {}
-        if r.get("processes"):
-            ov = ", ".join(f"{nm} {p['overruns']}" for nm, p in r["processes"].items())
-            fr = ", ".join(f"{lk} {_f(l.get('fresh_input_rate'), '{:.3f}')}" for lk, l in r["links"].items())
-            print(f"{cond[9:]}: overruns {ov}; fresh-input rate {fr}", file=stream)
+        if not r.get("processes"):
+            continue
+        lk = ", ".join(f"{k} {_f(_get(l, 'latency', 'p50_us'))}/{_f(_get(l, 'latency', 'p99_us'))}"
+                       + (f" fresh {_f(l.get('fresh_input_rate'), '{:.2f}')}" if cond != "lockstep" else "")
+                       for k, l in r["links"].items())
+        pr(f"{names[cond]}: links p50/p99 µs: {lk}")
+        co = ", ".join(f"{nm} {_f(p['compute']['p50_us'])}/{_f(p['compute']['p99_us'])}"
+                       for nm, p in r["processes"].items())
+        ov = ", ".join(f"{nm} {p['overruns']}" for nm, p in r["processes"].items())
+        pr(f"{'':{len(names[cond]) + 2}s}compute p50/p99 µs: {co}"
+           + (f"; overruns: {ov} of ~{max(p['ticks'] for p in r['processes'].values())} ticks"
+              if cond != "lockstep" else ""))
     ls = em.get("lockstep") or {}
     if ls.get("speed_x_realtime"):
-        print(f"lock-step: {ls['speed_x_realtime']:.2f}x real time ({ls['wall_per_tick_us']:.0f} µs per tick)",
-              file=stream)
+        pr(f"lock-step speed: {ls['speed_x_realtime']:.2f}x real time ({ls['wall_per_tick_us']:.0f} µs per tick)")
 
 
 # =========================================================================== main
@@ -1305,6 +1362,11 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
         children.stop_all()
     notes = ["Per-link one-way latencies come from the runtime's summary in meta_<name>.json, "
              "which keeps p50, p99 and max only: their p90/p99.9 are null and they have no histogram.",
+             "In real time the runtime stamps a message's arrival when the receiver drains its "
+             "queue at its own tick, so a real-time link latency includes the wait for the "
+             "receiver's schedule (half a period with the runtime's phases and zero configured "
+             "delay); in lock-step the receiver is usually blocked waiting, so its link latencies "
+             "are close to the transport's.",
              "The plant -> slave -> plant loop latency is derived (sum of stage percentiles), "
              "not measured end to end."] + [f"error: {e}" for e in errors]
     try:

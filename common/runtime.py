@@ -47,8 +47,9 @@ class _Input:
     """One input link: decoding, per-reason rejection counts, and the transport-free
     receiving end (``channel.LinkReceiver``: emulated channel, latest-value semantics)."""
 
-    def __init__(self, spec, codec: schema.Codec, sub, model, max_lead: int):
+    def __init__(self, spec, codec: schema.Codec, sub, model, max_lead: int, wake=None):
         self.spec, self.codec, self.sub = spec, codec, sub
+        self.wake = wake            # session-local publisher on the same key: wakes a blocked recv
         self.rx = LinkReceiver(spec.offset, spec.delay, spec.initial, model)
         self.rejected = {r: 0 for r in schema.REASONS}
         self.received = 0
@@ -60,13 +61,18 @@ class _Input:
     def last_stamp(self):
         return self.rx.last_stamp
 
+    clock_tick = None     # real time: () -> the tick the wall clock is in (set by the runner)
+
     def _accept(self, raw: bytes, now_ns: int):
+        if not raw:               # the watchdog's wake-up sample
+            return
         try:
             d = self.codec.decode(raw)
         except schema.DecodeError as e:
             self.rejected[e.reason] += 1
             return
-        if d.tick > self.k_now + self.max_lead:
+        ref = self.k_now if self.clock_tick is None else max(self.k_now, self.clock_tick())
+        if d.tick > ref + self.max_lead:
             self.rejected["future"] += 1
             return
         why = self.rx.offer(d.tick, d.values)
@@ -87,13 +93,18 @@ class _Input:
         wait when the peer disappears or stays silent past the peer timeout."""
         self.k_now = k
         while self.rx.max_seen < stamp:
+            if PEERS[self.spec.link] in watch.dead:      # its producer is gone: stop waiting
+                return self.freshest(k, stamp)
+            if watch.reason:
+                raise RunError(watch.reason)
             watch.waiting_since = monotonic_ns()
             raw = self.sub.recv(None)
             watch.waiting_since = 0
-            if raw is None or watch.reason:
+            if raw is None:
                 raise RunError(watch.reason or f"input {self.spec.link} closed")
-            self._accept(raw, monotonic_ns())
-            self.drain()
+            if raw:                                        # b"" is the watchdog's wake-up
+                self._accept(raw, monotonic_ns())
+                self.drain()
         return self.rx.select(k, stamp)
 
     def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
@@ -104,34 +115,48 @@ class _Input:
 
 
 class _Watchdog(threading.Thread):
-    """Ends a lock-step wait that cannot finish: the awaited peer's Zenoh session closed
-    (liveliness token gone: killed, crashed) or it stayed silent past ``timeout_s``
-    (0: wait forever, for a peer paused in a debugger).  It closes the input
-    subscriptions, which wakes the blocked ``recv``; ``reason`` says why."""
+    """Watches the peers of a lock-step wait.  When a peer's Zenoh session disappears
+    (liveliness token gone: killed, crashed) its links stop being waited for (``dead``);
+    when the awaited peers stay silent past ``timeout_s`` (0: forever, e.g. a peer paused
+    in a debugger) the run stops (``reason``).  Either way it wakes the blocked ``recv``
+    with an empty session-local sample on the awaited keys."""
 
     def __init__(self, runner, timeout_s: float):
         super().__init__(daemon=True, name="teleop-watchdog")
         self.r, self.timeout_ns = runner, int(timeout_s * 1e9)
         self.waiting_since = 0
         self.reason = ""
+        self.dead: frozenset = frozenset()
         self.stop = threading.Event()
 
+    def _wake(self):
+        for inp in self.r.inputs.values():
+            if inp.wake is not None:
+                try:
+                    inp.wake(b"")
+                except Exception:
+                    pass
+
     def run(self):
-        while not self.stop.wait(0.02):
+        last_wake = 0
+        while not self.stop.wait(0.005):
             r = self.r
-            gone = sorted(r._dead & set(r.peers_needed))
+            now = monotonic_ns()
             w = self.waiting_since
-            if gone:
-                self.reason = f"peer(s) {gone} gone (Zenoh session closed) during the run"
-            elif self.timeout_ns and w and monotonic_ns() - w > self.timeout_ns:
+            # a blocked wait is woken every 50 ms so that signal handlers (SIGINT/SIGTERM:
+            # close the records and stop) run even while a peer is silent
+            if w and now - w > 50_000_000 and now - last_wake > 50_000_000:
+                last_wake = now
+                self._wake()
+            gone = frozenset(r._dead & set(r.peers_needed))
+            if gone != self.dead:
+                self.dead = gone
+                self._wake()
+            if self.timeout_ns and w and not self.reason and now - w > self.timeout_ns:
                 self.reason = (f"no message from the peers within the peer timeout "
                                f"({self.timeout_ns / 1e9:g} s); last ticks seen: "
                                + ", ".join(f"{l}={i.last_stamp}" for l, i in r.inputs.items()))
-            if self.reason:
-                # closing one subscription does not wake a thread blocked in it (zenoh
-                # 1.10.2); closing the session does
-                r.bus.close()
-                return
+                self._wake()
 
 
 class ProcessRunner:
@@ -156,6 +181,7 @@ class ProcessRunner:
         self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
                                    | {n for n in NAMES if n != node.name})
         self._dead: set[str] = set()
+        self.peer_gone = None
         self._seen_alive: set[str] = set()
         self._setup()
 
@@ -163,13 +189,20 @@ class ProcessRunner:
     def _setup(self):
         bus, n = self.bus, self.node
         self.inputs = {}
+        self._wake_pubs = []
         L = self.sc.links
         max_lead = 5 + 2 * max(L.plant_to_slave, L.slave_to_plant, L.master_to_slave, L.slave_to_master)
         for spec in n.inputs:
             key, mt, attr = LINKS[spec.link]
             sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
             model = ChannelModel(getattr(self.sc.channel, attr), spec.link, self.sc.run.period_s)
-            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead)
+            wake = None
+            if spec.link not in self.link_buses:
+                zp = bus.session.declare_publisher(bus.key(key), allowed_destination=__import__(
+                    "zenoh").Locality.SESSION_LOCAL)
+                wake = zp.put
+                self._wake_pubs.append(zp)
+            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead, wake)
         self.pubs = {}
         for link in n.outputs:
             key, mt, _ = LINKS[link]
@@ -257,10 +290,19 @@ class ProcessRunner:
         epoch = self.handshake()
         realtime = self.mode == "realtime"
         seq = 0
-        peer_dead = lambda: bool(self._dead & set(self.peers_needed))  # noqa: E731
         watch = _Watchdog(self, self.peer_timeout_s if not realtime else 0.0)
         watch.start()
+        # after a peer is gone the node keeps ticking on its last inputs for ``grace``
+        # ticks, so that its watchdogs bring it to its safe state, then the run ends
+        sf = self.sc.safety
+        grace = 5 + max(sf.plant_command_timeout_ticks, sf.slave_master_timeout_ticks,
+                        sf.slave_state_timeout_ticks, sf.master_feedback_timeout_ticks)
+        degraded_from = None
         timer = PeriodicTimer(self.period_ns, epoch + int(self.phase * self.period_ns))
+        if realtime:
+            per = self.period_ns
+            for inp in self.inputs.values():
+                inp.clock_tick = lambda: (monotonic_ns() - epoch) // per
         pc = time.perf_counter_ns
         status_t = time.monotonic()
         worst_late = 0
@@ -272,6 +314,14 @@ class ProcessRunner:
                 sleep_until_ns(epoch)
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
+                if watch.dead and degraded_from is None:
+                    degraded_from = k
+                    self.peer_gone = {"peers": sorted(watch.dead), "tick": k, "monotonic_ns": monotonic_ns()}
+                    self.log(f"{node.name}: peer(s) {sorted(watch.dead)} gone at tick {k}; "
+                             f"running {grace} more ticks on the last inputs (watchdogs -> safe state)")
+                if degraded_from is not None and k - degraded_from >= grace:
+                    raise RunError(f"peer(s) {sorted(watch.dead)} gone (Zenoh session closed) at tick "
+                                   f"{degraded_from}; {node.name} stopped after {grace} ticks in its safe state")
                 t0 = pc()
                 ages = {}
                 inputs = {}
@@ -300,8 +350,6 @@ class ProcessRunner:
                     el = time.perf_counter() - t_start
                     self._ctl("status", tick=k, ticks=node.last + 1, rtf=(k * dt) / el if el > 0 else 0.0,
                               worst_late_us=worst_late / 1e3)
-                    if realtime and peer_dead():
-                        raise RunError(f"peer(s) {sorted(self._dead & set(self.peers_needed))} are gone")
         except RunError as e:
             error = str(e)
         except KeyboardInterrupt:
@@ -309,12 +357,13 @@ class ProcessRunner:
         except Exception as e:  # a bug or a non-finite state: stop cleanly, keep the records
             import traceback
             self.log(traceback.format_exc())
-            error = f"{type(e).__name__} at tick {k}: {e}"
+            error = watch.reason or f"{type(e).__name__} at tick {k}: {e}"
         finally:
             watch.stop.set()
             rec.close()
             trec.close()
         wall = time.perf_counter() - t_start
+        self.error_ns = monotonic_ns() if error else None
         summary = self._summary(k, wall, error)
         (self.dir / f"meta_{node.name}.json").write_text(json.dumps(summary, indent=1))
         try:
@@ -366,11 +415,13 @@ class ProcessRunner:
             }
         return {"process": self.node.name, "mode": self.mode, "run_id": self.run_id,
                 "last_tick": k, "ticks": self.node.last - self.node.first + 1,
-                "wall_time_s": wall, "error": error, "pid": os.getpid(),
+                "wall_time_s": wall, "error": error, "error_monotonic_ns": self.error_ns,
+                "peer_gone": self.peer_gone,
+                "pid": os.getpid(),
                 "scheduling": {**describe_scheduling(), **self.sched}, "timing": timing}
 
     def close(self):
-        for h in (self._alive_sub, self._token):
+        for h in [self._alive_sub, self._token] + self._wake_pubs:
             try:
                 h.undeclare()
             except Exception:

@@ -24,6 +24,12 @@ from common.bench import LATENCY_KEYS  # noqa: E402
 HDR_REL = 2e-3        # 3 significant digits: a reported value is within 1/1000 above the sample
 
 
+def _rank(vals, p):
+    """The sample at rank round(p % of n) (HDR's target count), from numpy's sort."""
+    v = np.sort(np.asarray(vals, dtype=float))
+    return float(v[max(1, int(p / 100.0 * len(v) + 0.5)) - 1])
+
+
 def _close(hdr_value, exact):
     return exact <= hdr_value + 1e-3 and hdr_value <= exact * (1 + HDR_REL) + 1e-3
 
@@ -34,8 +40,10 @@ def test_latency_summary_known_list():
     assert set(s) == set(LATENCY_KEYS)
     assert s["n"] == 1000
     for key, p in (("p50_us", 50), ("p90_us", 90), ("p99_us", 99), ("p999_us", 99.9)):
-        exact = float(np.percentile(vals, p, method="inverted_cdf"))
+        exact = _rank(vals, p)
         assert _close(s[key], exact), (key, s[key], exact)
+        # and numpy's own percentile, within one sample of rank and HDR precision
+        assert abs(s[key] - np.percentile(vals, p)) <= 1.0 + HDR_REL * exact
     assert _close(s["max_us"], 1000.0)
 
 
@@ -45,8 +53,10 @@ def test_latency_summary_matches_numpy_on_random_values():
     s = bench.latency_summary(vals)
     assert s["n"] == len(vals)
     for key, p in (("p50_us", 50), ("p90_us", 90), ("p99_us", 99), ("p999_us", 99.9)):
-        exact = float(np.percentile(np.rint(vals * 1000) / 1000, p, method="inverted_cdf"))
+        exact = _rank(np.rint(vals * 1000) / 1000, p)
         assert _close(s[key], exact), (key, s[key], exact)
+        near = np.percentile(vals, p)          # numpy's interpolated percentile
+        assert abs(s[key] - near) <= 2 * HDR_REL * near + 0.01 * near, (key, s[key], near)
     assert _close(s["max_us"], float(np.rint(vals.max() * 1000) / 1000))
     assert s["p50_us"] <= s["p90_us"] <= s["p99_us"] <= s["p999_us"] <= s["max_us"]
 
@@ -91,7 +101,8 @@ def test_compute_ratios():
            "links": {"joint_state": {"latency": _lat(75, 300)}},
            "loop_latency": {"estimate": _lat(250, 900)}}
     em = {"realtime_idle": run, "realtime_load": {"error": "failed"},
-          "lockstep": {"wall_per_tick_us": 500.0}}
+          "lockstep": {"processes": {"plant": {"lateness": _lat(0, 0)}}, "links": {},
+                       "loop_latency": {"estimate": _lat(300, 600)}, "wall_per_tick_us": 500.0}}
     r = bench.compute_ratios(floors, em)
     lat = r["realtime_idle"]["lateness"]["plant"]
     assert lat["p50_vs_bare_loop_p50"] == 2.0
@@ -104,6 +115,8 @@ def test_compute_ratios():
     assert r["realtime_idle"]["loop_latency"]["p99_vs_zenoh_rtt_p99"] == 3.0
     assert "realtime_load" not in r                    # a failed run has no ratios
     assert r["lockstep"]["wall_per_tick_vs_zenoh_rtt_p50"] == 5.0
+    assert r["lockstep"]["loop_latency"]["p50_vs_zenoh_rtt_p50"] == 3.0
+    assert "lateness" not in r["lockstep"]            # no wake-ups in lock-step
     assert r["floors"]["three_loops_p99_vs_one_loop_p99"] == 2.0
     assert r["floors"]["zenoh_unixsock_rtt_p50_vs_af_unix_rtt_p50"] == 5.0
     assert r["floors"]["zenoh_tcp_rtt_p50_vs_unixsock_rtt_p50"] == 1.5
@@ -181,7 +194,7 @@ def test_summarize_run_and_bench_schema(tmp_path):
     assert math.isclose(s["speed_x_realtime"], 0.3 / 0.31)
 
     ls = bench.summarize_run(run, mode="lockstep")
-    assert ls["processes"]["plant"]["overruns"] == 0 and "loop_latency" not in ls
+    assert ls["processes"]["plant"]["overruns"] == 0 and ls["loop_latency"]["derived"]
 
     rng = np.random.default_rng(2)
     loop = lambda: {"lateness_ns": rng.integers(10_000, 90_000, 500).tolist(), "skipped_ticks": 0}  # noqa: E731
