@@ -48,7 +48,7 @@ import tempfile
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -816,6 +816,16 @@ def _run_pids(run_dir: Path) -> list[int]:
     return pids
 
 
+def _is_our_process(pid: int, run_dir: Path) -> bool:
+    """True if ``pid`` is alive and its command line names ``run_dir`` (so a recycled PID
+    belonging to something else is never signalled)."""
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return False
+    return str(run_dir) in cmd
+
+
 def run_teleop_start(children: Children, run_dir: Path, mode: str, ticks: int | None,
                      scenario: str, progress: Progress, expect_s: float) -> dict:
     """``python -m common.cli start --mode MODE [--ticks N] --no-figures --out DIR``, bounded:
@@ -846,10 +856,11 @@ def run_teleop_start(children: Children, run_dir: Path, mode: str, ticks: int | 
         if p.poll() is None:
             Children.stop(p, sig=signal.SIGINT, grace_s=10.0)
             for pid in _run_pids(run_dir):       # grandchildren this run started
-                try:
-                    os.killpg(pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
+                if _is_our_process(pid, run_dir):
+                    try:
+                        os.killpg(pid, signal.SIGKILL)
+                    except (ProcessLookupError, PermissionError):
+                        pass
         log.close()
     return {"cmd": cmd, "rc": p.returncode, "timed_out": timed_out,
             "command_wall_s": time.monotonic() - t0, "dir": str(run_dir)}
@@ -1422,6 +1433,19 @@ def main(args) -> int:
     cfg = BenchConfig.for_mode(quick, getattr(args, "scenario", None))
     out = Path(getattr(args, "out", None) or f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
     progress = Progress()
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        def _term(*_):
+            raise KeyboardInterrupt
+        old_term = signal.signal(signal.SIGTERM, _term)   # SIGTERM cleans up like Ctrl-C
+    try:
+        return _main(cfg, out, quick, progress)
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _main(cfg: BenchConfig, out: Path, quick: bool, progress: Progress) -> int:
     progress.say(f"teleop bench{' --quick' if quick else ''} -> {out}  "
                  f"({os.cpu_count()} CPUs, scenario {Path(cfg.scenario).name})")
     try:

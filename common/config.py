@@ -170,9 +170,21 @@ class Slave(_S, kw_only=True):
 
 class Master(_S, kw_only=True):
     """``kind = "ideal"``: the closed loop (62) of a dynamically cancelled master pinned to
-    its virtual surface (docs/model.md)."""
+    its virtual surface (docs/model.md).  ``kind = "literal"`` and ``"physical"``: a device
+    with its own dynamics (1) driven by the human (34), lambda_v from (30), the master
+    torque (31) from measured positions and velocities only (docs/master.md).
 
-    kind: Literal["ideal"] = "ideal"
+    Variant keys (literal/physical only; unset: the kind's default):
+    ``update`` of (30) per tick: "explicit" (``iterations`` steps on the estimated
+    acceleration; literal), "iterated" (``iterations`` steps on the device model's predicted
+    acceleration), "implicit" (their fixed point; physical); ``inertia_compensation`` c_H in
+    tau_m = ... + c_H H_m a_hat (1: (31) with the estimated acceleration; literal);
+    ``human_normal_damping_ns_m`` (hand damping along the normal, default 0);
+    ``accel_filter_hz`` (low-pass of the acceleration estimate, 0: none);
+    ``device_substeps`` (RK4 steps per tick of (1)).  ``arm`` is the device (default: the
+    slave arm for ideal/literal, a light haptic device for physical)."""
+
+    kind: Literal["ideal", "literal", "physical"] = "ideal"
     k_Fv: NonNeg
     k_Fiv: NonNeg
     eta_per_s: Pos = 500.0
@@ -180,6 +192,27 @@ class Master(_S, kw_only=True):
     xi: Pos = 0.1
     omega_n_rad_s: Pos = 200.0
     arm: Arm | None = None
+    update: Literal["explicit", "iterated", "implicit"] | None = None
+    iterations: Annotated[int, msgspec.Meta(ge=1, le=1000)] | None = None
+    inertia_compensation: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] | None = None
+    human_normal_damping_ns_m: NonNeg = 0.0
+    accel_filter_hz: NonNeg = 0.0
+    device_substeps: Annotated[int, msgspec.Meta(ge=1, le=100)] = 1
+
+    def __post_init__(self):
+        if self.kind == "ideal":
+            for k, default in (("update", None), ("iterations", None), ("inertia_compensation", None),
+                               ("human_normal_damping_ns_m", 0.0), ("accel_filter_hz", 0.0),
+                               ("device_substeps", 1)):
+                _need(getattr(self, k) == default, k,
+                      'only for kind = "literal" or "physical" (the ideal master has no device dynamics)')
+        for k in ("human_normal_damping_ns_m", "accel_filter_hz"):
+            _finite([getattr(self, k)], k)
+        update = self.update or {"literal": "explicit", "physical": "implicit"}.get(self.kind)
+        if update == "implicit":
+            _need(self.k_Fv > 0.0, "k_Fv", "the implicit update of (30) needs k_Fv > 0 (lambda_v acts through it)")
+            _need(self.iterations is None, "iterations",
+                  'not used by update = "implicit" (the fixed point of the iteration)')
 
 
 class HumanPath(_S, kw_only=True):

@@ -128,7 +128,7 @@ def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
             ("future", c.encode(k + 100000, 0, 0, (1.0, -1.0)))]
 
 
-def bad_input_fault(sc_path, workdir: Path, ticks: int = 3000) -> dict:
+def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
     """A faulty publisher sends every kind of bad joint_state message to the slave during a
     lock-step run; the run must equal the reference run without them."""
     from .transport import Bus, mesh_endpoints
@@ -142,7 +142,8 @@ def bad_input_fault(sc_path, workdir: Path, ticks: int = 3000) -> dict:
         eps = mesh_endpoints(None, run_id, NAMES)
         with Bus(run_id, role="connect", endpoints=[], connect=list(eps.values())) as bus:
             pub = bus.publisher("plant/joint_state", congestion="block")
-            _wait_records(out / "record_slave.arrows", 100_000)
+            bus.wait_matching("plant/joint_state", 30.0)
+            _wait_records(out / "record_slave.arrows", 60_000)
             t_first = monotonic_ns()
             for rnd in range(20):
                 for reason, raw in _bad_messages(run_id, 1000 + rnd * 50):

@@ -164,7 +164,7 @@ def test_realtime_with_tbf_completes(run_id, tmp_path):
 
 # --------------------------------------------------------------------------- netem
 
-_NETEM_WHY = netns.probe_netem() if _WHY_NOT is None else _WHY_NOT
+_NETEM_WHY = netns.probe_netem() if _WHY_NOT is None else None
 
 
 @needs_netns
@@ -180,7 +180,8 @@ def test_netem_run(run_id, tmp_path):
 
 
 @needs_netns
-@pytest.mark.skipif(_NETEM_WHY is None, reason="this kernel has netem (test_netem_run covers it)")
+@pytest.mark.skipif(_WHY_NOT is None and _NETEM_WHY is None,
+                    reason="this kernel has netem (test_netem_run covers it)")
 def test_netem_missing_fails_clearly_and_leaves_nothing(run_id, tmp_path):
     out = tmp_path / "run"
     r = _netns_run(run_id, out, "--netem", "delay 10ms 2ms loss 1%")
@@ -238,7 +239,13 @@ def test_allow_remote_is_the_only_relaxation():
             validate_endpoint(ep)                 # refused without --allow-remote ...
         assert validate_endpoint(ep, allow_remote=True) == ep
     args = SimpleNamespace(scenario=str(PAPER), mode="lockstep", peer_timeout=30.0, join_timeout=60.0,
-                           ticks=10, sched_fifo=0)
+                           ticks=10, sched_fifo=0, transport="tcp", viewer=False)
+    from common.startall import _cmd as start_cmd      # what `teleop start` passes
+    flags = lambda c: {x for x in c if x.startswith("--")}  # noqa: E731
+    for name in NAMES:
+        extra = flags(netns.process_cmd(name, args, "relax", Path("/tmp/x"), eps)) - flags(
+            start_cmd(name, args, "relax", Path("/tmp/x"), 30.0, 60.0))
+        assert extra == {"--allow-remote", "--endpoint"}
     for name in NAMES:
         cmd = netns.process_cmd(name, args, "relax", Path("/tmp/x"), eps)
         assert cmd.count("--allow-remote") == 1

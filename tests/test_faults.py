@@ -1,0 +1,77 @@
+"""Watchdogs (exact transition ticks in the deterministic schedule), bad input injected
+into a lock-step run (never applied: the run stays bit-identical), and a killed process in
+real time (survivors reach their safe states and exit naming it)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import config, faults
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return config.load(PAPER)
+
+
+# (link, record column, expected first flagged row for messages lost from tick 1000)
+# plant: tick k uses the command stamped k-1 for row k-1; the age reaches 20 at row 1019.
+# slave: row k uses the state / master command stamped k; ages 10 / 100 at rows 1009 / 1099.
+# master: row k-1 uses the feedback stamped k-1; age 100 at row 1099.
+CASES = [("slave_to_plant", "plant_safe_state", "plant_command_timeout_ticks", 1019),
+         ("plant_to_slave", "slave_no_state", "slave_state_timeout_ticks", 1009),
+         ("master_to_slave", "slave_hold", "slave_master_timeout_ticks", 1099),
+         ("slave_to_master", "master_feedback_lost", "master_feedback_timeout_ticks", 1099)]
+
+
+@pytest.mark.parametrize("link,column,attr,first", CASES)
+def test_watchdog_transition_tick_is_exact(sc, tmp_path, link, column, attr, first):
+    row = faults.watchdog_fault(sc, link, column, attr, tmp_path, start=1000, length=200, ticks=1600)
+    assert row["detail"]["first_flagged_tick"] == first
+    assert row["records_complete"]
+    from common.record import read_table, to_arrays
+    a = to_arrays(read_table(tmp_path / f"watchdog-{link}" / "record.arrows")[0])
+    flag = a[column] > 0.5
+    assert not flag[:first].any()
+    if column == "plant_safe_state":
+        assert flag[first:].all(), "the brake is latched until re-armed"
+        # braking: zero torque command replaced by -B qd, the arm comes to rest
+        assert abs(a["qd_s_rad_s_0"][-1]) < 1e-4 and abs(a["qd_s_rad_s_1"][-1]) < 1e-4
+        np.testing.assert_allclose(a["tau_applied_nm_0"][first + 5],
+                                   -sc.safety.plant_brake_damping_nms * a["qd_s_rad_s_0"][first + 5])
+    else:
+        assert flag[first:1200].all()
+        assert not flag[1250:].any(), "recovers when the messages come back"
+    if column == "slave_hold":
+        # the force set-point ramps from its last value to zero over slave_force_ramp_s
+        f = a["lambda_sd_cmd_n"]
+        ramp = int(sc.safety.slave_force_ramp_s / sc.run.period_s)
+        assert f[first] > 10.0
+        for j in (1, 50, 100):          # the hold lasts until the messages return at 1200
+            assert f[first + j] == pytest.approx((1.0 - j / ramp) * f[first], rel=1e-12)
+        # the held pose is the slave's pose at the transition
+        assert a["x_m_cmd_m_0"][first + 50] == a["x_m_cmd_m_0"][first]
+
+
+def test_bad_messages_are_rejected_and_never_applied(tmp_path):
+    row = faults.bad_input_fault(PAPER, tmp_path, ticks=4000)
+    d = row["detail"]
+    assert sum(d["sent"].values()) == 200
+    assert d["identical_to_reference"], "a rejected message changed the run"
+    assert row["messages_applied"] == 0
+    for reason in ("size", "version", "type", "run_id", "non_finite", "range", "stale", "future"):
+        assert d["rejected_by_reason"].get(reason, 0) == d["sent"][reason], reason
+    assert row["records_complete"]
+
+
+def test_killed_plant_in_real_time(tmp_path):
+    row = faults.kill_fault(PAPER, "plant", "realtime", tmp_path, ticks=20000)
+    d = row["detail"]
+    assert row["safe_state_reached"], d
+    assert all("plant" in (e or "") for e in d["errors"].values())
+    assert all(rc == 3 for rc in d["exit_codes"].values())
+    assert d["safe_state_flags"] == {"slave_no_state": True}
+    assert row["records_complete"], d
