@@ -137,6 +137,15 @@ class LinkReceiver:
         if stamp < 0:
             return self.initial, 0
         p = self.pending
+        if self.model is None:
+            # plain delay line: the message the schedule asks for is usable exactly now
+            v = p.pop(stamp, None)
+            if v is not None:
+                self.last_values, self.last_stamp = v[0], stamp
+                if p:
+                    for s in [s for s in p if s < stamp]:
+                        del p[s]
+            return self.last_values, stamp - self.last_stamp
         if p:
             best = -1
             for s, (_, avail) in p.items():

@@ -57,8 +57,8 @@ def cmd_bench(args) -> int:
     if args.what == "compute":
         from .bench_compute import main as bench_main
         return bench_main(args)
-    print(f"unknown benchmark {args.what!r}", file=sys.stderr)
-    return 2
+    from .bench import main as bench_main
+    return bench_main(args)
 
 
 def main(argv=None) -> int:
@@ -100,8 +100,10 @@ def main(argv=None) -> int:
     f.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     f.add_argument("--out", help="output directory (default runs/faults-<time>)")
     f.set_defaults(fn=lambda a: __import__("common.faults", fromlist=["main"]).main(a))
-    b = sub.add_parser("bench", help="benchmarks (compute: per-component cost per tick)")
-    b.add_argument("what", choices=["compute"])
+    b = sub.add_parser("bench", help="latency/jitter harness (floors + emulator); "
+                       "`bench compute`: per-component cost per tick")
+    b.add_argument("what", nargs="?", choices=["compute"], default=None)
+    b.add_argument("--quick", action="store_true", help="the short set (under a minute)")
     b.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", help="write bench_compute.json here")

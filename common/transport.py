@@ -46,6 +46,9 @@ Choices, and why
   (``poll_us``, 20 us by default, for the first ms; then 200 us; 1 ms after 10 ms) - never
   a busy loop.  Measured: the timed path costs ~30-70 us more per round trip than
   ``recv(None)``; a Python-callback handler (GIL on Zenoh's thread) was no better.
+* Authentication and access control are off by default; ``security=`` (from
+  :mod:`common.security`) adds per-process users or certificates and ACL rules to a
+  config, and ``Bus.config`` then holds a redacted copy.  See docs/security.md.
 """
 from __future__ import annotations
 
@@ -76,6 +79,7 @@ __all__ = [
     "free_tcp_port",
     "mesh_endpoints",
     "remove_stale_socket",
+    "redact",
     "Bus",
     "Publication",
     "Subscription",
@@ -192,16 +196,19 @@ def default_endpoint(
     is safe.  If that path does not fit ``sun_path`` (107 bytes) a short,
     deterministic ``<tmp>/tz-<hash>.sock`` is used instead, so every process computes the
     same path.  ``transport="tcp"``: ``tcp/127.0.0.1:<port>``; without ``port`` one is
-    derived deterministically from (run_id, name) in [20000, 30000).
+    derived deterministically from (run_id, name) in [20000, 30000).  ``transport="tls"``:
+    the same address as ``tcp`` with the ``tls/`` protocol (for :mod:`common.security`'s
+    TLS mode; Zenoh has no TLS over unix sockets).
     """
     run_id = str(run_id)
-    if transport == "tcp":
+    if transport in ("tcp", "tls"):
         if port is None:
             h = hashlib.sha1(f"{run_id}/{name}".encode()).digest()
             port = 20000 + int.from_bytes(h[:4], "big") % 10000
-        return tcp_endpoint(port)
+        ep = tcp_endpoint(port)
+        return ep if transport == "tcp" else "tls/" + ep.split("/", 1)[1]
     if transport != "unixsock":
-        raise ValueError(f"unknown transport {transport!r} (use 'unixsock' or 'tcp')")
+        raise ValueError(f"unknown transport {transport!r} (use 'unixsock', 'tcp' or 'tls')")
     safe_run, safe_name = _SAFE.sub("_", run_id), _SAFE.sub("_", name)
     base = os.fspath(run_dir_or_tmp) if run_dir_or_tmp else tempfile.gettempdir()
     base = os.path.abspath(base)
@@ -271,12 +278,20 @@ def config_dict(
     allow_remote: bool = False,
     lowlatency: bool = True,
     lease_ms: int | None = None,
+    security: Mapping | None = None,
 ) -> dict:
-    """The configuration :func:`zenoh_config` loads, as a plain dict (for run metadata).
+    """The configuration :func:`zenoh_config` loads, as a plain dict.
 
     ``role="listen"``: listen on ``endpoints`` and also connect to ``connect`` (a process can
     do both; that is how the mesh is built).  ``role="connect"``: connect to ``endpoints``
     (plus ``connect``) and listen nowhere.
+
+    ``security``: optional configuration additions from :mod:`common.security` (``id``,
+    ``transport.auth``, ``transport.link.tls``, ``access_control``), deep-merged into the
+    result; they may not touch ``mode``, ``scouting``, ``listen`` or ``connect``.  The
+    result then holds a password: record :func:`redact` of it, never the dict itself.
+    With TLS settings in ``security`` every endpoint must be ``tls/`` (a non-TLS link
+    carries no certificate name, so the access control would deny everything on it).
     """
     if isinstance(endpoints, str):
         endpoints = [endpoints]
@@ -310,7 +325,45 @@ def config_dict(
     }
     if lease_ms is not None:
         cfg["transport"]["link"] = {"tx": {"lease": int(lease_ms)}}
+    if security:
+        bad = sorted(set(security) & {"mode", "scouting", "listen", "connect"})
+        if bad:
+            raise ValueError(f"security additions may not set {bad}")
+        if (security.get("transport") or {}).get("link", {}).get("tls"):
+            plain = [e for e in listen_eps + connect_eps if not e.startswith("tls/")]
+            if plain:
+                raise ValueError(f"TLS security needs tls/ endpoints, got {plain}")
+        _deep_merge(cfg, security)
     return cfg
+
+
+def _deep_merge(dst: dict, src: Mapping) -> dict:
+    for k, v in src.items():
+        if isinstance(v, Mapping) and isinstance(dst.get(k), dict):
+            _deep_merge(dst[k], v)
+        else:
+            dst[k] = json.loads(json.dumps(v))  # a copy, and JSON-serialisable
+    return dst
+
+
+def redact(cfg: Mapping) -> dict:
+    """A copy of a :func:`config_dict` result without secrets (for logs and run metadata):
+    the user/password password is ``"***"``; the access control is summarised."""
+    out = json.loads(json.dumps(cfg))
+    pw = out.get("transport", {}).get("auth", {}).get("usrpwd", {})
+    if pw.get("password") is not None:
+        pw["password"] = "***"
+    if "id" in out:
+        out["id"] = "***"
+    acl = out.get("access_control")
+    if isinstance(acl, dict):
+        out["access_control"] = {
+            "enabled": acl.get("enabled", False),
+            "default_permission": acl.get("default_permission"),
+            "rules": len(acl.get("rules", [])),
+            "subjects": sorted({s.get("id", "") for s in acl.get("subjects", [])}),
+        }
+    return out
 
 
 def zenoh_config(
@@ -321,6 +374,7 @@ def zenoh_config(
     allow_remote: bool = False,
     lowlatency: bool = True,
     lease_ms: int | None = None,
+    security: Mapping | None = None,
 ) -> zenoh.Config:
     """A loopback-only peer :class:`zenoh.Config` (JSON5 built from :func:`config_dict`).
 
@@ -329,7 +383,7 @@ def zenoh_config(
     listener cannot hear each other; use :func:`mesh_config` for more than two processes.
     """
     cfg = config_dict(role, endpoints, connect=connect, allow_remote=allow_remote,
-                      lowlatency=lowlatency, lease_ms=lease_ms)
+                      lowlatency=lowlatency, lease_ms=lease_ms, security=security)
     return zenoh.Config.from_json5(json.dumps(cfg))
 
 
@@ -516,6 +570,7 @@ class Bus:
         allow_remote: bool = False,
         lowlatency: bool = True,
         lease_ms: int | None = None,
+        security: Mapping | None = None,
     ):
         run_id = str(run_id)
         _check_chunks("run_id", run_id)
@@ -523,11 +578,15 @@ class Bus:
             raise ValueError(f"run_id {run_id!r} must not contain '/'")
         self.run_id = run_id
         self.prefix = f"{KEY_ROOT}/{run_id}"
-        self.config = config_dict(role, endpoints, connect=connect, allow_remote=allow_remote,
-                                  lowlatency=lowlatency, lease_ms=lease_ms)
-        for ep in self.config["listen"]["endpoints"]:
+        full = config_dict(role, endpoints, connect=connect, allow_remote=allow_remote,
+                           lowlatency=lowlatency, lease_ms=lease_ms, security=security)
+        #: the configuration without secrets (:func:`redact`); safe to log or record
+        self.config = redact(full) if security else full
+        self.secure = bool(security)
+        for ep in full["listen"]["endpoints"]:
             remove_stale_socket(ep)
-        self._session = zenoh.open(zenoh.Config.from_json5(json.dumps(self.config)))
+        self._session = zenoh.open(zenoh.Config.from_json5(json.dumps(full)))
+        del full
         self._pubs: dict[str, Publication] = {}
         self._subs: list[Subscription] = []
         self._closed = False
@@ -542,16 +601,27 @@ class Bus:
         *,
         transport: str = "unixsock",
         endpoints: Mapping[str, str] | None = None,
+        connect_to: Iterable[str] | None = None,
         **kw,
     ) -> "Bus":
         """Process ``me`` of a full mesh over ``names``: listen on its own endpoint, connect to
-        all others (endpoints from :func:`mesh_endpoints` unless given)."""
+        all others (endpoints from :func:`mesh_endpoints` unless given).
+
+        ``connect_to``: connect only to these names (default: all others).  The others must
+        then connect to ``me``; :mod:`common.security` uses this so that the plant only
+        *accepts* connections (user/password authentication identifies the connecting side
+        only).  ``security=`` (see :func:`config_dict`) is passed on to :class:`Bus`.
+        """
         names = list(names)
         if me not in names:
             names.append(me)
         eps = dict(endpoints) if endpoints is not None else mesh_endpoints(
             run_dir_or_tmp, run_id, names, transport=transport)
-        others = [eps[n] for n in names if n != me]
+        targets = [n for n in names if n != me] if connect_to is None else list(connect_to)
+        unknown = [n for n in targets if n not in eps]
+        if unknown:
+            raise ValueError(f"connect_to names {unknown} have no endpoint")
+        others = [eps[n] for n in targets if n != me]
         return cls(run_id, role="listen", endpoints=[eps[me]], connect=others, **kw)
 
     # -- keys -------------------------------------------------------------------------

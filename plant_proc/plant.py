@@ -153,18 +153,23 @@ class ContactPlant:
         """Newton steps on phi(q) = 0 (minimum-norm), then remove the normal velocity with
         the mass-weighted projection qd -= H^-1 J^T (J H^-1 J^T)^-1 J qd: an inelastic
         impulse at re-contact, a rounding-size drift correction otherwise."""
-        for _ in range(newton):
-            H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+        H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+        for i in range(newton):
+            if i:
+                H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
             phi, nx, ny = self._sev(x, y)[:3]
             j0 = nx * J00 + ny * J10
             j1 = nx * J01 + ny * J11
             f = phi / (j0 * j0 + j1 * j1)
             q0 -= j0 * f
             q1 -= j1 * f
-        H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
-        phi, nx, ny = self._sev(x, y)[:3]
-        j0 = nx * J00 + ny * J10
-        j1 = nx * J01 + ny * J11
+        # the position correction is of rounding size except at an impact, so the velocity
+        # projection reuses this evaluation's H and J_phi (exact enough: O(correction))
+        if newton > 1:
+            H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+            phi, nx, ny = self._sev(x, y)[:3]
+            j0 = nx * J00 + ny * J10
+            j1 = nx * J01 + ny * J11
         det = H00 * H11 - H01 * H01
         w0 = (H11 * j0 - H01 * j1) / det
         w1 = (H00 * j1 - H01 * j0) / det
