@@ -108,7 +108,7 @@ REASONS = ("unknown_id", "length", "counter", "range", "stale", "duplicate", "er
 JOINT_IO_CHOICES = ("zenoh", "can", "socketcan", "remote", "virtual")
 
 ST_SEARCHING, ST_SEEN, ST_ESTABLISHED, ST_STOPPED = 0, 1, 2, 3
-_SLICE_S = 0.05          # a blocked recv re-checks ``closed`` this often
+_SLICE_S = 0.02          # a blocked recv re-checks ``closed`` / ``wake`` this often
 _MAX_PENDING = 64        # ticks being assembled at once
 _BITS_SAMPLE = 16        # exact frame length of every 16th sent frame (stats)
 
@@ -467,6 +467,7 @@ class CanSubscription:
         self._bus = bus
         self._q: deque = deque()      # (ready_ns, tick, bytes)
         self.closed = False
+        self._wake: bytes | None = None
 
     # called by the bus with its rx lock held
     def _push(self, ready_ns: int, tick: int, raw: bytes):
@@ -495,8 +496,9 @@ class CanSubscription:
 
     def recv(self, timeout_s: float | None) -> bytes | None:
         """The next complete tick, waiting up to ``timeout_s`` (None: until one arrives or
-        the subscription / bus is closed, then None).  Blocks in the CAN interface (no
-        polling) in slices of 50 ms to notice ``close()`` from another thread."""
+        the subscription / bus is closed, then None; ``b""`` after :meth:`wake`).  Blocks in
+        the CAN interface (no polling) in slices of 20 ms to notice ``close()`` / ``wake()``
+        from another thread."""
         if self.closed:
             return None
         deadline = None if timeout_s is None else monotonic_ns() + int(timeout_s * 1e9)
@@ -508,6 +510,9 @@ class CanSubscription:
                 return raw
             if self.closed or bus.closed:
                 return None
+            if self._wake is not None:
+                raw, self._wake = self._wake, None
+                return raw
             wait = int(_SLICE_S * 1e9)
             if deadline is not None:
                 if now >= deadline:
@@ -533,6 +538,12 @@ class CanSubscription:
         while q and q[0][0] <= now:
             out.append(q.popleft()[2])
         return out
+
+    def wake(self, payload: bytes = b"") -> None:
+        """Make a blocked (or the next) :meth:`recv` return ``payload`` (within 20 ms): the
+        runtime's watchdog wake-up, like its session-local Zenoh put of ``b""``.  Safe from
+        another thread."""
+        self._wake = bytes(payload)
 
     def close(self) -> None:
         self.closed = True
@@ -649,7 +660,7 @@ class CanJointBus:
                 "params": asdict(self.params), "encoding": self.io.describe()}
 
     def close(self) -> None:
-        """Close the subscription (wakes a blocked recv within 50 ms), send a Stopped
+        """Close the subscription (wakes a blocked recv within 20 ms), send a Stopped
         heartbeat and shut the python-can bus down if this object opened it.  Safe from
         another thread (e.g. the runtime's watchdog); idempotent."""
         if self.closed:

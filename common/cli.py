@@ -93,7 +93,10 @@ def main(argv=None) -> int:
     st.add_argument("--ticks", type=int, help="shorten the run to this many ticks")
     st.add_argument("--peer-timeout", type=float, default=30.0)
     st.add_argument("--join-timeout", type=float, default=60.0)
-    st.add_argument("--sched-fifo", type=int, default=0)
+    st.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
+                    help="SCHED_FIFO priority for the three processes (root); off by default")
+    st.add_argument("--pin", action="store_true",
+                    help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true")
     st.set_defaults(fn=lambda a: __import__("common.startall", fromlist=["main"]).main(a))
     f = sub.add_parser("faults", help="inject faults (killed processes, bad messages, lost links) and report")

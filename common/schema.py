@@ -117,9 +117,11 @@ def encode_control(kind: str, sender: str, run_id: str, **fields) -> bytes:
 
 
 def decode_control(buf: bytes, run_id: str) -> dict:
+    if len(buf) > 65536:
+        raise DecodeError("size", f"control message of {len(buf)} bytes")
     try:
         d = json.loads(buf)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         raise DecodeError("size", "control message is not JSON") from None
     if not isinstance(d, dict) or d.get("v") != SCHEMA_VERSION:
         raise DecodeError("version", f"control message version {d.get('v') if isinstance(d, dict) else '?'}")

@@ -29,6 +29,10 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout):
         c += ["--viewer"]
     if args.sched_fifo:
         c += ["--sched-fifo", str(args.sched_fifo)]
+    if getattr(args, "pin", False):
+        # plant and slave share CPU 0 (their round trip is on every tick's critical path;
+        # measured faster on one CPU), the master gets CPU 1
+        c += ["--cpu", "1" if name == "master" else "0"]
     return c
 
 
@@ -143,7 +147,7 @@ def main(args) -> int:
             f.close()
         if bus is not None:
             bus.close()
-    if failed is None:
+    if failed is None and not interrupted:
         for name, p in procs.items():
             if p.returncode not in (0, None):
                 failed = (name, p.returncode)

@@ -21,7 +21,9 @@ the *previous* tick (optionally low-passed, ``accel_filter_hz``).
 Per tick (period dt), inputs: slave feedback (lambda_hat, Jhat, x_s, xd_s):
  1. the human's desired x_d(t), q_d = IK(x_d), qd_d, lambda_sd(t) (as ``IdealMaster``)
  2. measure q, qd; a_hat; H, N = C qd + D qd + g, x_m, J, Jdot qd (one ``terms2`` call)
- 3. virtual surface (26)-(29) with x_sd = x_m, the filter (27) discretised exactly,
+ 3. virtual surface (26)-(29) (``master.virtual_surface``) with x_sd = x_m, xd_sd = J qd,
+    xdd_sd = J qdd + Jdot qd (qdd: a_hat or the prediction below), xd_sa the mean rate of
+    the exactly discretised filter (27) over the tick, xdd_sa = 0 (``surface_accel``),
     Jhat' = (Jhat[k] - Jhat[k-1]) / dt from the feedback
  4. lambda_v by the variant's update of (30) (below)
  5. tau_m = N + c_H H a_hat - Jhat_v^T (k_Fv (lambda_v - lambda_hat) + k_Fiv dF_vs)     (31)
@@ -63,11 +65,11 @@ from .master import IdealMaster, bayo_avello_step, virtual_surface
 # The default device of kind = "physical" when the scenario gives no [master.arm]: a light
 # two-link haptic device with the slave's link lengths (x_sd = x_m without scaling needs the
 # same workspace), 0.2 kg and 0.1 kg uniform links, 0.02 N m s/rad joint friction.  Its
-# apparent mass along the surface normal is 0.03-0.22 kg on the paper's path (the paper
-# arm's: 0.21-2.4 kg), that of desktop haptic devices.
-HAPTIC_DEVICE = dict(lengths_m=[0.38, 0.38], masses_kg=[0.2, 0.1], com_fractions=[0.5, 0.5],
-                     friction_nms=[0.02, 0.02], gravity_mps2=0.0)
-
+# apparent mass along the normal is 0.03-0.22 kg on the paper's path (the paper arm's:
+# 0.2-2.7 kg), that of desktop haptic devices.  Stability does not need it (the implicit
+# update is stable for any device mass, docs/master.md); transparency does: the device's
+# inertia enters lambda_v as m_n a_n / (k_Fv + k_Fh), so the paper arm as the device gives a
+# 15 % larger transparency error.  kind = "literal" keeps the paper's device (= slave arm).
 # Variant defaults per kind (scenario keys of [master] override them).
 VARIANTS = {
     "literal": dict(update="explicit", iterations=1, inertia_compensation=1.0),
@@ -94,6 +96,13 @@ class PhysicalMaster:
     """Same interface as ``IdealMaster``: ``initial``, ``output``, ``step``,
     ``diag_columns``, ``from_scenario``, ``force``."""
 
+    # The virtual surface's own acceleration xdd_sa = eta (xd_s_hat - xd_sa) in phidd (29)
+    # would make the device's normal acceleration follow the slave's *estimated*
+    # acceleration with gain eta = 500 /s, a loop through the channel: measured, it diverges
+    # within 30 ticks at zero delay.  The device treats the surface as moving at constant
+    # velocity over a tick (xdd_sa = 0); True restores the term for experiments.
+    surface_accel = False
+
     def __init__(self, arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, alpha, xi, wn,
                  path, force, elbow: str, dt: float, update: str = "implicit",
                  iterations: int = 1, inertia_compensation: float = 0.0,
@@ -118,7 +127,8 @@ class PhysicalMaster:
         self.bh = float(human_normal_damping)
         self.beta = 1.0 - math.exp(-2.0 * math.pi * accel_filter_hz * dt) if accel_filter_hz > 0 else 1.0
         self.substeps = int(substeps)
-        self.ff_acc = False
+        if self.substeps < 1 or self.iterations < 1:
+            raise ValueError("substeps and iterations must be >= 1")
 
     @classmethod
     def from_scenario(cls, sc):
@@ -188,7 +198,7 @@ class PhysicalMaster:
         xds0, xds1 = fa * (xs - sa0) / dt, fa * (ys - sa1) / dt       # mean xd_sa over the tick
         eta = self.eta
         xdds0, xdds1 = eta * (fb.xd_s[0] - xds0), eta * (fb.xd_s[1] - xds1)
-        if not self.ff_acc:
+        if not self.surface_accel:
             xdds0 = xdds1 = 0.0
         cH, kFv = self.cH, self.kFv
         # lambda-independent part of tau_m: N + c_H H a_hat - Jhat_v^T (-k_Fv lam_hat + k_Fiv dF_vs)
@@ -298,3 +308,101 @@ def make_master(sc):
     if sc.master.kind == "ideal":
         return IdealMaster.from_scenario(sc)
     return PhysicalMaster.from_scenario(sc)
+
+
+# ---------------------------------------------------------------------- linear analysis
+def linear_update_matrix(m: float, *, update: str = "implicit", iterations: int = 1,
+                         c_H: float = 0.0, alpha: float = 1.0, xi: float = 0.1, wn: float = 200.0,
+                         k_Fv: float = 0.1, k_Fiv: float = 0.1, k_Fh: float = 0.01, k_Fih: float = 0.1,
+                         d: float = 0.0, b_h: float = 0.0, K_p: float = 0.0, K_v: float = 0.0,
+                         constraint: bool = True, m_model: float | None = None, beta: float = 1.0,
+                         dt: float = 1e-3):
+    """The tick map x[k+1] = A x[k] of ``PhysicalMaster.step`` linearised along one task
+    direction, as a 7x7 matrix (docs/master.md, "Why it is stable").
+
+    Along the estimated normal (``constraint = True``) the device is a mass ``m`` (its
+    apparent mass 1/(Jhat_v H^-1 Jhat_v^T)) with friction ``d`` (cancelled with the velocity
+    measured at the start of the tick) and the human's normal damping ``b_h``; the virtual
+    surface is at rest at s = 0 (phi_v = s) and lambda_hat, lambda_sd are zero (the
+    homogeneous part).  Along a tangent (``constraint = False``) lambda_v = 0 and the human's
+    PD (34) acts with task-space gains ``K_p``, ``K_v``.  ``m_model`` is the mass the device
+    model believes (default ``m``).  The step mirrors the implementation:
+
+        a_hat = (v - v_prev)/dt, a_f += beta (a_hat - a_f), e_hat = a_f - a_model_prev
+        F_b = c_H m_model a_f - k_Fiv I                (the lambda-independent device force)
+        explicit: iterations x  lambda += alpha (a_f + 2 xi wn v + wn^2 s)
+        iterated: iterations x  lambda += alpha (phidd(lambda) + 2 xi wn v + wn^2 s),
+                  phidd(lambda) = (F_b - k_Fv lambda)/m_model + e_hat
+        implicit: phidd(lambda) + 2 xi wn v + wn^2 s = 0
+        F = F_b - k_Fv lambda, a_model = F/m_model
+        m s'' = F + d v[k] - k_Fh lambda - k_Fih I - K_p s - (K_v + b_h + d) s'   (exact ZOH)
+        I += dt lambda
+
+    State order: (s, v, v_prev, lambda_prev, I, a_f, a_model_prev); I is the homogeneous part
+    of both force integrals dF_vs, dF_vd.
+    """
+    import numpy as np
+    from scipy.linalg import expm
+    mm = m if m_model is None else m_model
+    # continuous part over one tick: z = (s, v, u) with u the held input force
+    Ac = np.array([[0.0, 1.0, 0.0], [-K_p / m, -(K_v + b_h + d) / m, 1.0 / m], [0.0, 0.0, 0.0]])
+    Phi = expm(Ac * dt)
+
+    def step(x):
+        s, v, vp, lp, I, af, amp = x
+        ah = (v - vp) / dt
+        af = af + beta * (ah - af)
+        eh = af - amp
+        Fb = c_H * mm * af - k_Fiv * I
+        r = 2.0 * xi * wn * v + wn * wn * s
+        lam = 0.0
+        if constraint:
+            if update == "explicit":
+                lam = lp
+                for _ in range(iterations):
+                    lam = lam + alpha * (af + r)
+            elif update == "iterated":
+                lam = lp
+                for _ in range(iterations):
+                    lam = lam + alpha * ((Fb - k_Fv * lam) / mm + eh + r)
+            elif update == "implicit":
+                lam = (Fb / mm + eh + r) / (k_Fv / mm)
+            else:
+                raise ValueError(f"unknown update {update!r}")
+        F = Fb - k_Fv * lam
+        u = F + d * v - (k_Fh * lam + k_Fih * I if constraint else 0.0)
+        sn, vn, _ = Phi @ np.array([s, v, u])
+        if not constraint:                     # no multiplier, no force integrals
+            return np.array([sn, vn, v, 0.0, 0.0, af, F / mm])
+        return np.array([sn, vn, v, lam, I + dt * lam, af, F / mm])
+
+    A = np.zeros((7, 7))
+    for j in range(7):
+        e = np.zeros(7)
+        e[j] = 1.0
+        A[:, j] = step(e)
+    return A
+
+
+def spectral_radius(A) -> float:
+    import numpy as np
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def variant_matrix(master: "PhysicalMaster", m_n: float, **kw):
+    """``linear_update_matrix`` with the gains and the variant of a built master."""
+    args = dict(update=master.update, iterations=master.iterations, c_H=master.cH,
+                alpha=master.alpha, xi=master.xi, wn=master.wn, k_Fv=master.kFv,
+                k_Fiv=master.kFiv, k_Fh=master.kFh, k_Fih=master.kFih, b_h=master.bh,
+                beta=master.beta, dt=master.dt)
+    args.update(kw)
+    return linear_update_matrix(m_n, **args)
+
+
+def apparent_normal_mass(arm, q: Vec, jhat: Vec) -> float:
+    """1 / (Jhat_v H^-1 Jhat_v^T), Jhat_v = Jhat J(q): the device's mass along Jhat [kg]."""
+    H00, H01, H11, _, _, _, _, J00, J01, J10, J11, _, _ = arm.terms2(q[0], q[1], 0.0, 0.0)
+    jx, jy = jhat
+    j0, j1 = jx * J00 + jy * J10, jx * J01 + jy * J11
+    det = H00 * H11 - H01 * H01
+    return det / (H11 * j0 * j0 - 2.0 * H01 * j0 * j1 + H00 * j1 * j1)

@@ -96,14 +96,16 @@ class Procs:
                 pass
         for f in self.files:
             f.close()
-        # unix socket files a killed process could not remove (ours: unique run ids)
+        # unix socket (and Zenoh's .lock) files a killed process could not remove
+        # (ours: unique run ids)
         for rid in self.run_ids:
             for ep in mesh_endpoints(None, rid, NAMES).values():
                 path = ep.split("/", 1)[1]
-                try:
-                    os.unlink(path)
-                except OSError:
-                    pass
+                for f in (path, path + ".lock"):
+                    try:
+                        os.unlink(f)
+                    except OSError:
+                        pass
 
 
 @pytest.fixture
@@ -380,9 +382,6 @@ def test_schema_random_json_control_decode_or_raise_decode_error(doc):
     _decode_any(schema.decode_control, json.dumps(doc).encode(), RUN)
 
 
-@pytest.mark.xfail(strict=True, reason="common/schema.py decode_control: json.loads raises RecursionError "
-                   "(not caught: only ValueError/UnicodeDecodeError are) on deeply nested JSON, "
-                   "so a malformed control message escapes as RecursionError instead of DecodeError")
 @pytest.mark.parametrize("buf", [b"[" * 100_000, b'{"a":' * 100_000], ids=["array", "object"])
 def test_schema_deeply_nested_control_is_a_decode_error(buf):
     with pytest.raises(schema.DecodeError):

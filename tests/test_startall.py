@@ -164,10 +164,12 @@ class Start:
         self.stdout_f.close()
         self.stderr_f.close()
         for ep in mesh_endpoints(None, self.run_id, NAMES).values():
-            try:
-                os.unlink(ep.split("/", 1)[1])
-            except OSError:
-                pass
+            path = ep.split("/", 1)[1]
+            for f in (path, path + ".lock"):      # left by a killed process
+                try:
+                    os.unlink(f)
+                except OSError:
+                    pass
 
 
 @pytest.fixture
@@ -298,11 +300,6 @@ def test_start_sigint_stops_children_and_keeps_records(sigint_run):
     assert m["partial"] is True
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "common/startall.py: after Ctrl-C, _stop() SIGTERMs the children, they exit 3 "
-    "('interrupted (SIGINT/SIGTERM)'), and the post-stop scan `if failed is None: ... "
-    "p.returncode not in (0, None)` then reports \"process 'plant' failed (exit 3)\" and "
-    "returns 1 instead of 130"))
 def test_start_sigint_exit_status_is_130(sigint_run):
     s, rc, _ = sigint_run
     assert rc == 130, f"exit {rc}\nstderr:\n{s.stderr()}"
