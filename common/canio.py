@@ -56,8 +56,12 @@ Decisions
   first, or the pending buffer overflowed): an incomplete tick is never delivered.
 * **Bus time**: :func:`frame_bits` (exact, with CRC-15 and bit stuffing) and
   :func:`bus_load`; ``emulate_frame_time=True`` delivers a tick no earlier than the
-  modelled end of its last frame on a wire of ``bitrate_bps`` (frames of one direction
-  queue behind each other), so a saturated bus shows up as latency.
+  modelled end of its last frame on a wire of ``bitrate_bps``.  Each node models the whole
+  bus: the frames it sends (at their send time) and the frames it receives (at the
+  sender's time stamp) queue first come, first served behind each other (arbitration by
+  identifier is not modelled), so a saturated bus shows up as growing latency.  The model
+  only delays: when the real transport is slower than the modelled wire, the real latency
+  stands.
 
 Interfaces: ``virtual`` (python-can, one process), ``socketcan`` (``vcan0``), ``remote``
 (python-can-remote: :func:`serve` hosts a virtual bus on 127.0.0.1:PORT, clients
@@ -110,6 +114,7 @@ JOINT_IO_CHOICES = ("zenoh", "can", "socketcan", "remote", "virtual")
 ST_SEARCHING, ST_SEEN, ST_ESTABLISHED, ST_STOPPED = 0, 1, 2, 3
 _SLICE_S = 0.02          # a blocked recv re-checks ``closed`` / ``wake`` this often
 _MAX_PENDING = 64        # ticks being assembled at once
+_MAX_BATCH = 1 << 16     # frames processed per service call at most (a flood cannot pin us)
 _BITS_SAMPLE = 16        # exact frame length of every 16th sent frame (stats)
 
 
@@ -721,6 +726,14 @@ class CanJointBus:
                 self.counts["saturated"] += 1
             self._send(can.Message(arbitration_id=ids[j], data=data, is_extended_id=False,
                                    timestamp=ts, check=False), congestion)
+            if self.params.emulate_frame_time:
+                self._on_wire(send_ns, ids[j], data)
+
+    def _on_wire(self, t_ns: int, fid: int, data) -> int:
+        """Bus model: the frame starts when it was sent and the wire is free; -> its end."""
+        start = t_ns if t_ns > self._wire_free_ns else self._wire_free_ns
+        self._wire_free_ns = end = start + int(frame_bits(fid, bytes(data[:8])) * self._bit_ns)
+        return end
 
     def _send_heartbeat(self, state: int):
         now = monotonic_ns()
@@ -764,7 +777,7 @@ class CanJointBus:
                     got = True
                     self._on_frame(msg)
                     n += 1
-                    if n >= 512:
+                    if n >= _MAX_BATCH:
                         break
                     msg = self.can.recv(0.0)
             except Exception as e:
@@ -796,6 +809,9 @@ class CanJointBus:
             c["unknown_id"] += 1
             return
         data = msg.data
+        wire_end = 0
+        if self.params.emulate_frame_time:
+            wire_end = self._on_wire(self._msg_ns(msg), fid, data)
         if fid in self._peer_hb:
             self._on_heartbeat(fid, data)
             return
@@ -842,10 +858,8 @@ class CanJointBus:
             return
         ent["v"][j] = value
         ent["ts"] = min(ent["ts"], t_ns)
-        if self.params.emulate_frame_time:
-            start = max(t_ns, self._wire_free_ns)
-            self._wire_free_ns = start + int(frame_bits(fid, data) * self._bit_ns)
-            ent["ready"] = self._wire_free_ns
+        if wire_end > ent["ready"]:
+            ent["ready"] = wire_end
         if len(ent["v"]) == self.io.n_joints:
             self._deliver(tick, ent)
 
@@ -983,11 +997,18 @@ def _check_host(host: str):
         raise ValueError(f"the remote CAN server must bind a loopback address, not {host!r}")
 
 
-def serve(port: int, channel: str, host: str = "127.0.0.1", *, ready=None):
+def serve(port: int, channel: str, host: str = "127.0.0.1", *, ready=None,
+          parent_pid: int | None = None):
     """Host a python-can virtual bus ``channel`` for remote clients on ``host:port``
-    (loopback only; timestamps preserved).  Blocks until interrupted (SIGINT/SIGTERM).
-    ``ready(port)`` is called once listening (port 0 picks a free one)."""
+    (loopback only; timestamps preserved).  Blocks until interrupted (SIGINT/SIGTERM) or,
+    with ``parent_pid``, until that process is gone.  ``ready(port)`` is called once
+    listening (port 0 picks a free one)."""
     server = make_server(port, channel, host)
+    if parent_pid:
+        def _watch_parent():
+            if os.getppid() != parent_pid:
+                raise KeyboardInterrupt
+        server.service_actions = _watch_parent     # called by serve_forever every poll
     try:
         if ready is not None:
             ready(server.server_port)
@@ -1024,7 +1045,7 @@ def start_server_process(port: int = 0, channel: str = "teleop-joint-io", *,
     :func:`stop_process`."""
     cwd = cwd or str(Path(__file__).resolve().parent.parent)
     proc = subprocess.Popen([python, "-m", "common.canio", "serve", "--port", str(port),
-                             "--channel", channel], cwd=cwd, stdout=subprocess.PIPE,
+                             "--channel", channel, "--parent-pid", str(os.getpid())], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=log if log is not None else subprocess.DEVNULL, text=True)
     line = _readline_timeout(proc, timeout_s)
     if not line.startswith("ready "):
@@ -1154,6 +1175,8 @@ def main(argv=None) -> int:
     s.add_argument("--port", type=int, default=0, help="TCP port (0: pick a free one; printed)")
     s.add_argument("--channel", default="teleop-joint-io", help="virtual bus channel name")
     s.add_argument("--host", default="127.0.0.1", help="loopback address to bind")
+    s.add_argument("--parent-pid", type=int, default=0,
+                   help="exit when this process (the one that started the server) is gone")
     r = sp.add_parser("rtt", help="tick round trip through a remote server subprocess")
     r.add_argument("--port", type=int, default=0)
     r.add_argument("--ticks", type=int, default=2000)
@@ -1176,7 +1199,7 @@ def main(argv=None) -> int:
         import signal
         signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
         try:
-            serve(args.port, args.channel, args.host,
+            serve(args.port, args.channel, args.host, parent_pid=args.parent_pid or None,
                   ready=lambda port: print(f"ready {remote_url(port, args.host)} pid {os.getpid()}",
                                            flush=True))
         except (ValueError, OSError) as exc:

@@ -103,6 +103,10 @@ def main(argv=None) -> int:
     f.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     f.add_argument("--out", help="output directory (default runs/faults-<time>)")
     f.set_defaults(fn=lambda a: __import__("common.faults", fromlist=["main"]).main(a))
+    nn = sub.add_parser("netns", help="run across two network namespaces joined by a veth pair (root)")
+    from .netns import add_arguments, dispatch
+    add_arguments(nn)
+    nn.set_defaults(fn=dispatch)
     b = sub.add_parser("bench", help="latency/jitter harness (floors + emulator); "
                        "`bench compute`: per-component cost per tick")
     b.add_argument("what", nargs="?", choices=["compute"], default=None)

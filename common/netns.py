@@ -466,11 +466,15 @@ def run(args) -> int:
         interrupted = True
         log("netns: interrupted: stopping the processes")
     finally:
+        # a second Ctrl-C/SIGTERM must not cut the teardown short (it is bounded: ~10 s)
+        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for s in old:
+            signal.signal(s, signal.SIG_IGN)
         _stop(procs)
         for f in logs.values():
             f.close()
         problems = pair.teardown()
-        for s, h in old.items():
+        for s, h in [*old.items(), (signal.SIGINT, old_int)]:
             signal.signal(s, h)
         info["teardown_problems"] = problems
         for p in problems:

@@ -607,7 +607,8 @@ class Bus:
         """Process ``me`` of a full mesh over ``names``: listen on its own endpoint, connect to
         all others (endpoints from :func:`mesh_endpoints` unless given).
 
-        ``connect_to``: connect only to these names (default: all others).  The others must
+        ``connect_to``: connect only to these of ``names`` (default: all others; names not
+        in ``names`` are ignored).  The others must
         then connect to ``me``; :mod:`common.security` uses this so that the plant only
         *accepts* connections (user/password authentication identifies the connecting side
         only).  ``security=`` (see :func:`config_dict`) is passed on to :class:`Bus`.
@@ -617,11 +618,9 @@ class Bus:
             names.append(me)
         eps = dict(endpoints) if endpoints is not None else mesh_endpoints(
             run_dir_or_tmp, run_id, names, transport=transport)
-        targets = [n for n in names if n != me] if connect_to is None else list(connect_to)
-        unknown = [n for n in targets if n not in eps]
-        if unknown:
-            raise ValueError(f"connect_to names {unknown} have no endpoint")
-        others = [eps[n] for n in targets if n != me]
+        targets = [n for n in names if n != me] if connect_to is None else \
+            [n for n in connect_to if n in names and n != me]
+        others = [eps[n] for n in targets]
         return cls(run_id, role="listen", endpoints=[eps[me]], connect=others, **kw)
 
     # -- keys -------------------------------------------------------------------------

@@ -70,6 +70,9 @@ from .master import IdealMaster, bayo_avello_step, virtual_surface
 # update is stable for any device mass, docs/master.md); transparency does: the device's
 # inertia enters lambda_v as m_n a_n / (k_Fv + k_Fh), so the paper arm as the device gives a
 # 15 % larger transparency error.  kind = "literal" keeps the paper's device (= slave arm).
+HAPTIC_DEVICE = dict(lengths_m=[0.38, 0.38], masses_kg=[0.2, 0.1], com_fractions=[0.5, 0.5],
+                     friction_nms=[0.02, 0.02], gravity_mps2=0.0)
+
 # Variant defaults per kind (scenario keys of [master] override them).
 VARIANTS = {
     "literal": dict(update="explicit", iterations=1, inertia_compensation=1.0),

@@ -239,7 +239,7 @@ def test_allow_remote_is_the_only_relaxation():
             validate_endpoint(ep)                 # refused without --allow-remote ...
         assert validate_endpoint(ep, allow_remote=True) == ep
     args = SimpleNamespace(scenario=str(PAPER), mode="lockstep", peer_timeout=30.0, join_timeout=60.0,
-                           ticks=10, sched_fifo=0, transport="tcp", viewer=False)
+                           ticks=10, sched_fifo=0, transport="tcp", viewer=False, pin=False)
     from common.startall import _cmd as start_cmd      # what `teleop start` passes
     flags = lambda c: {x for x in c if x.startswith("--")}  # noqa: E731
     for name in NAMES:

@@ -1,0 +1,421 @@
+"""``teleop study delay``: sweep the master <-> slave delay (lock-step, reproducible).
+
+For each master (``ideal``, ``physical``, ``literal``: ``master.kind``) and each delay d
+(ticks, applied to both ``links.master_to_slave`` and ``links.slave_to_master``, so the
+round trip is 2 d), optionally with Bernoulli loss on both master links, one run of the
+scenario.  Every run is the in-process reference run (``common.sim.run_reference``), which
+is equal bit for bit to the lock-step three-process run (same nodes, same schedule, same
+channel receiver), so the study is reproducible and fast.
+
+Per run: the metrics of ``common.report`` (t >= 1 s) plus, from the record, the slave's
+tracking error of the command it received (|x_s - x_m_cmd|: tracking without the pure lag),
+the master's distance from its virtual surface, and the checks below; then a status:
+
+* ``diverged``: the run raised, a recorded state is not finite, the slave's protective stop
+  fired, or the force error exceeded ``FORCE_BLOWUP_N`` (a blow-up);
+* ``lost_contact``: ``contact_lost_ticks > 0``;
+* ``degraded``: finite and in contact, but an error above the paper-level ``BOUNDS``;
+* ``ok``.
+
+Writes ``study.json`` (every run, a per-master summary: where each status first appears)
+and ``delay_study.png`` (force tracking, position tracking and transparency errors against
+delay, log y, one line per master, markers for lost-contact and diverged runs).
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
+
+DEFAULT_DELAYS = "0,5,10,20,50,100,200"
+DEFAULT_MASTERS = "ideal,physical"
+MASTERS = ("ideal", "physical", "literal")
+# Paper-level bounds (README: the figures the paper's Section 4 reaches) -> "degraded".
+BOUNDS = {"pos_err_rms_mm": 0.1, "force_err_rms_n": 0.5, "transparency_err_rms_n": 0.5}
+FORCE_BLOWUP_N = 100.0          # force error above this: diverged (lambda_sd <= 60 N)
+FINITE_COLUMNS = ("x_m_m_0", "x_m_m_1", "lambda_v_n", "x_s_m_0", "x_s_m_1", "lambda_s_n",
+                  "lambda_hat_n", "q_m_rad_0", "q_m_rad_1")
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+REFERENCE_NOTE = ("in-process reference runs (common.sim.run_reference): equal bit for bit to "
+                  "the lock-step three-process run of the same scenario")
+
+
+def add_arguments(p) -> None:
+    """The arguments of ``teleop study delay`` (all optional)."""
+    p.add_argument("--delays", default=DEFAULT_DELAYS,
+                   help=f"delays in ticks, each way, comma-separated (default {DEFAULT_DELAYS})")
+    p.add_argument("--master", default=DEFAULT_MASTERS,
+                   help="masters, comma-separated: ideal, physical, literal, or all "
+                        f"(default {DEFAULT_MASTERS})")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="Bernoulli loss probability on both master links (default 0)")
+    p.add_argument("--seed", type=int, default=1, help="channel seed (default 1)")
+    p.add_argument("--out", help="output directory (default runs/delay-study)")
+    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
+    p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes, default 1)")
+    p.add_argument("--keep-records", action="store_true", help="keep each run's record.arrows")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def parse_delays(text) -> list[int]:
+    if isinstance(text, (list, tuple)):
+        vals = [int(v) for v in text]
+    else:
+        try:
+            vals = [int(v) for v in str(text).split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"--delays: expected comma-separated tick counts, got {text!r}") from None
+    if not vals or any(v < 0 for v in vals):
+        raise ValueError(f"--delays: need one or more non-negative tick counts, got {text!r}")
+    return sorted(set(vals))
+
+
+def parse_masters(text) -> list[str]:
+    if isinstance(text, (list, tuple)):
+        vals = list(text)
+    else:
+        vals = [v.strip() for v in str(text).split(",") if v.strip()]
+    if vals == ["all"]:
+        vals = list(MASTERS)
+    bad = [v for v in vals if v not in MASTERS]
+    if not vals or bad:
+        raise ValueError(f"--master: choose from {', '.join(MASTERS)} or all, got {text!r}")
+    return list(dict.fromkeys(vals))
+
+
+def scenario_for(base, master: str, delay: int, loss: float = 0.0, seed: int = 1):
+    """The base scenario with ``master.kind``, both master link delays and the loss."""
+    import msgspec
+
+    from . import config
+    m = msgspec.structs.replace(base.master, kind=master)
+    links = msgspec.structs.replace(base.links, master_to_slave=delay, slave_to_master=delay)
+    ch = base.channel
+    if loss > 0.0:
+        lo = config.Loss(kind="bernoulli", p=loss)
+        ch = msgspec.structs.replace(
+            ch, master_to_slave=msgspec.structs.replace(ch.master_to_slave, seed=seed, loss=lo),
+            slave_to_master=msgspec.structs.replace(ch.slave_to_master, seed=seed, loss=lo))
+    name = f"{base.run.name}-{master}-d{delay}" + (f"-loss{loss:g}" if loss > 0 else "")
+    return config.replace(base, master=m, links=links, channel=ch,
+                          run=msgspec.structs.replace(base.run, name=name))
+
+
+def _first(mask):
+    import numpy as np
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if len(idx) else None
+
+
+def _record_checks(run_dir: Path, settle_s: float = 1.0) -> dict:
+    import numpy as np
+
+    from .report import load_run
+    a, _, _ = load_run(run_dir)
+    t = a["t_s"]
+    ok = np.ones(len(t), dtype=bool)
+    for c in FINITE_COLUMNS:
+        if c in a:
+            ok &= np.isfinite(a[c])
+    m = t >= settle_s - 1e-12
+    with np.errstate(all="ignore"):
+        cmd = np.hypot(a["x_s_m_0"] - a["x_m_cmd_m_0"], a["x_s_m_1"] - a["x_m_cmd_m_1"]) * 1e3
+        phi_v = np.abs(a["phi_v_m"]) * 1e3
+        lam_v = np.abs(a["lambda_v_n"])
+        out = {
+            "finite": bool(ok.all()),
+            "first_nonfinite_tick": _first(~ok),
+            "first_contact_lost_tick": _first(a["contact"] < 0.5),
+            "protective_stop": bool(np.any(a["slave_protective_stop"] > 0.5)),
+            "first_protective_stop_tick": _first(a["slave_protective_stop"] > 0.5),
+            "pos_cmd_err_rms_mm": float(np.sqrt(np.mean(cmd[m] ** 2))) if m.any() else None,
+            "phi_v_max_mm": float(np.max(phi_v[m])) if m.any() else None,
+            "lambda_v_max_n": float(np.max(lam_v)) if len(t) else None,
+        }
+    for k, v in list(out.items()):
+        if isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+    return out
+
+
+def classify(metrics: dict | None, checks: dict | None, error: str | None) -> tuple[str, str]:
+    """(status, reason) of one run (module docstring)."""
+    if error is not None:
+        return "diverged", f"the run raised: {error}"
+    if not checks["finite"]:
+        return "diverged", f"non-finite state from tick {checks['first_nonfinite_tick']}"
+    if checks["protective_stop"]:
+        return "diverged", f"slave protective stop at tick {checks['first_protective_stop_tick']}"
+    fmax = metrics.get("force_err_max_n")
+    if fmax is None or fmax > FORCE_BLOWUP_N:
+        return "diverged", f"force error blow-up (max {fmax} N > {FORCE_BLOWUP_N:g} N)"
+    if metrics.get("contact_lost_ticks", 0) > 0:
+        return "lost_contact", (f"{metrics['contact_lost_ticks']} ticks off the surface, first at "
+                                f"tick {checks['first_contact_lost_tick']}")
+    over = [f"{k} = {metrics[k]:.3g} > {b:g}" for k, b in BOUNDS.items()
+            if metrics.get(k) is None or metrics[k] > b]
+    if over:
+        return "degraded", "; ".join(over)
+    return "ok", "all errors within the paper-level bounds"
+
+
+KEEP = ("pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
+        "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
+        "contact_force_min_n", "contact_lost_ticks", "ticks")
+
+
+def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
+    """One run of the study (picklable arguments: runs in a worker process too)."""
+    import msgspec
+
+    from . import config, report, sim
+    sc = msgspec.convert(sc_dict, type=config.Scenario)
+    d = Path(run_dir)
+    if d.exists():
+        shutil.rmtree(d)
+    t0 = time.perf_counter()
+    metrics = checks = error = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # NaN/overflow in diverged runs
+        try:
+            sim.run_reference(sc, d, progress=False)
+        except Exception as e:                                # divergence can raise anywhere
+            error = f"{type(e).__name__}: {e}"
+        try:
+            m = report.report(d, figs=False)
+            metrics = {k: m.get(k) for k in KEEP}
+            checks = _record_checks(d)
+        except Exception as e:
+            error = error or f"{type(e).__name__}: {e}"
+    status, reason = classify(metrics, checks, error)
+    if not keep_record:
+        for p in d.glob("record*.arrows"):
+            p.unlink()
+    return {"status": status, "reason": reason, "metrics": metrics or {}, "checks": checks or {},
+            "wall_time_s": time.perf_counter() - t0}
+
+
+def _summary(runs: list[dict], masters: list[str]) -> dict:
+    out = {}
+    for mk in masters:
+        rs = sorted((r for r in runs if r["master"] == mk), key=lambda r: r["delay_ticks"])
+        s = {"ok_up_to_ticks": None, "first_degraded_ticks": {}, "first_lost_contact_ticks": None,
+             "first_diverged_ticks": None, "stops_working_ticks": None}
+        for r in rs:
+            if r["status"] != "ok":
+                break
+            s["ok_up_to_ticks"] = r["delay_ticks"]
+        for key in BOUNDS:
+            s["first_degraded_ticks"][key] = next(
+                (r["delay_ticks"] for r in rs if r["status"] != "ok" and
+                 (r["metrics"].get(key) is None or r["metrics"][key] > BOUNDS[key])), None)
+        s["first_lost_contact_ticks"] = next((r["delay_ticks"] for r in rs if r["status"] == "lost_contact"), None)
+        s["first_diverged_ticks"] = next((r["delay_ticks"] for r in rs if r["status"] == "diverged"), None)
+        s["stops_working_ticks"] = next((r["delay_ticks"] for r in rs
+                                         if r["status"] in ("lost_contact", "diverged")), None)
+        out[mk] = s
+    return out
+
+
+def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
+                ticks: int | None = None, jobs: int = 1, progress: bool = True,
+                keep_records: bool = False, scenario_path: str | None = None) -> dict:
+    """Run the sweep, write ``study.json`` and ``delay_study.png`` in ``out``; return the
+    study dictionary."""
+    import msgspec
+
+    from . import config
+    if not 0.0 <= loss <= 1.0:
+        raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
+    if ticks is not None:
+        sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    dt = sc.run.period_s
+    jobs_list = []
+    for mk in masters:
+        for d in delays:
+            s = scenario_for(sc, mk, d, loss, seed)
+            jobs_list.append((mk, d, config.to_dict(s), str(out / "runs" / f"{mk}_d{d:05d}")))
+    t0 = time.perf_counter()
+    results: dict[int, dict] = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs_list), unit="run", desc="teleop study delay", file=sys.stderr)
+
+    def done(i, res):
+        results[i] = res
+        mk, d = jobs_list[i][:2]
+        if bar is not None:
+            m = res["metrics"]
+            f = lambda k: "-" if m.get(k) is None else f"{m[k]:.3g}"   # noqa: E731
+            bar.write(f"  {mk:8s} d = {d:5d} ticks: {res['status']:12s} force {f('force_err_rms_n')} N, "
+                      f"pos {f('pos_err_rms_mm')} mm, transparency {f('transparency_err_rms_n')} N "
+                      f"({res['wall_time_s']:.1f} s)", file=sys.stderr)
+            bar.update(1)
+
+    if jobs > 1 and len(jobs_list) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+            futs = {ex.submit(run_one, j[2], j[3], keep_records): i for i, j in enumerate(jobs_list)}
+            for fu in as_completed(futs):
+                done(futs[fu], fu.result())
+    else:
+        for i, j in enumerate(jobs_list):
+            done(i, run_one(j[2], j[3], keep_records))
+    if bar is not None:
+        bar.close()
+    runs = []
+    for i, (mk, d, _, rdir) in enumerate(jobs_list):
+        r = results[i]
+        runs.append({"master": mk, "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt,
+                     "status": r["status"], "reason": r["reason"], "metrics": r["metrics"],
+                     "checks": r["checks"], "wall_time_s": r["wall_time_s"],
+                     "run_dir": str(Path(rdir).relative_to(out))})
+    study = {
+        "study": "delay",
+        "mode": "reference",
+        "note": REFERENCE_NOTE,
+        "scenario": scenario_path,
+        "ticks": sc.run.ticks,
+        "period_s": dt,
+        "delay_links": ["master_to_slave", "slave_to_master"],
+        "loss": {"kind": "bernoulli", "p": loss, "seed": seed,
+                 "links": ["master_to_slave", "slave_to_master"]} if loss > 0 else {"kind": "none"},
+        "delays_ticks": list(delays),
+        "masters": list(masters),
+        "bounds": dict(BOUNDS),
+        "force_blowup_n": FORCE_BLOWUP_N,
+        "runs": runs,
+        "summary": _summary(runs, masters),
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    (out / "study.json").write_text(json.dumps(study, indent=1))
+    plot(study, out / "delay_study.png")
+    return study
+
+
+COLORS = {"ideal": "tab:blue", "physical": "tab:orange", "literal": "tab:red"}
+STYLES = {"ideal": ("o", "-"), "physical": ("s", "--"), "literal": ("^", "-.")}
+PANELS = (("force_err_rms_n", "force tracking error rms |λ_s − λ_sd| [N]"),
+          ("pos_err_rms_mm", "position tracking error rms ‖x_s − x_m‖ [mm]"),
+          ("transparency_err_rms_n", "transparency error rms |λ_v − λ_s| [N]"))
+
+
+def plot(study: dict, path) -> None:
+    """Three panels against the delay (symlog x, log y): one line per master; a hollow
+    diamond marks a run that lost contact, a cross at the top of the panel a diverged run
+    (one row per master)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.lines import Line2D
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), constrained_layout=True)
+    delays = study["delays_ticks"]
+    masters = study["masters"]
+    pos = [d for d in delays if d > 0]
+    for ax, (key, label) in zip(axes, PANELS):
+        good = [r["metrics"].get(key) for r in study["runs"] if r["status"] != "diverged"]
+        good = [v for v in good if v is not None and v > 0 and math.isfinite(v)]
+        if key in BOUNDS:
+            good.append(BOUNDS[key])
+        top = max(good) * 10 if good else 1e3
+        bottom = min(good) / 3 if good else 1e-3
+        for im, mk in enumerate(masters):
+            rs = sorted((r for r in study["runs"] if r["master"] == mk), key=lambda r: r["delay_ticks"])
+            x = np.array([r["delay_ticks"] for r in rs], dtype=float)
+            y = np.array([np.nan if r["status"] == "diverged" or r["metrics"].get(key) is None
+                          else r["metrics"][key] for r in rs], dtype=float)
+            c = COLORS.get(mk)
+            mrk, ls = STYLES.get(mk, ("o", "-"))
+            ax.plot(x, y, marker=mrk, ls=ls, color=c, label=mk, ms=5 if im == 0 else 4, lw=1.4)
+            if key == "pos_err_rms_mm":
+                yc = np.array([np.nan if r["status"] == "diverged" or r["checks"].get("pos_cmd_err_rms_mm") is None
+                               else r["checks"]["pos_cmd_err_rms_mm"] for r in rs], dtype=float)
+                ax.plot(x, yc, ls=":", color=c, lw=1.3)
+            lost = [i for i, r in enumerate(rs) if r["status"] == "lost_contact"]
+            if lost:
+                ax.plot(x[lost], y[lost], "D", mfc="none", mec="k", ms=11, mew=1.5)
+            div = [i for i, r in enumerate(rs) if r["status"] == "diverged"]
+            if div:   # one row per master at the top of the panel
+                ax.plot(x[div], np.full(len(div), top / 1.8 ** (im + 1)), "X", color=c, ms=10, mec="k")
+        if key in BOUNDS:
+            ax.axhline(BOUNDS[key], color="0.5", ls="--", lw=1)
+        ax.set_yscale("log")
+        ax.set_xscale("symlog", linthresh=max(1, min(pos, default=1)), linscale=0.5)
+        ax.set_xlim(0, max(delays + [1]) * 1.4)
+        ax.set_xticks(delays)
+        ax.set_xticklabels([str(d) for d in delays], fontsize=8, rotation=45 if len(delays) > 8 else 0)
+        ax.minorticks_off()
+        ax.set_ylim(bottom, top)
+        ax.set_xlabel("delay each way master ↔ slave [ticks = ms at 1 kHz]")
+        ax.set_title(label, fontsize=10)
+        ax.grid(True, which="major", alpha=0.3)
+    handles = [Line2D([], [], color=COLORS.get(mk), marker=STYLES.get(mk, ("o", "-"))[0],
+                      ls=STYLES.get(mk, ("o", "-"))[1], label=f"{mk} master") for mk in masters]
+    handles += [Line2D([], [], ls=":", color="0.3", label="‖x_s − x_m received‖ (without the lag)"),
+                Line2D([], [], ls="none", marker="D", mfc="none", mec="k", ms=9, label="lost contact"),
+                Line2D([], [], ls="none", marker="X", color="0.5", mec="k", ms=9,
+                       label="diverged (row per master, at the top)"),
+                Line2D([], [], ls="--", color="0.5", label="paper-level bound")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
+    lo = study["loss"]
+    fig.suptitle(f"delay study: {study['ticks']} ticks per run, "
+                 + (f"Bernoulli loss p = {lo['p']:g} on both master links" if lo["kind"] != "none" else "no loss")
+                 + " (lock-step reference runs)", fontsize=11)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _print_summary(study: dict) -> None:
+    print(f"delay study ({study['note']})")
+    print(f"{'master':9s} {'delay':>6s} {'status':13s} {'force rms':>10s} {'pos rms':>9s} "
+          f"{'pos/cmd':>8s} {'transp rms':>10s}")
+    for r in study["runs"]:
+        m, c = r["metrics"], r["checks"]
+        f = lambda v: "-" if v is None else f"{v:.3g}"   # noqa: E731
+        print(f"{r['master']:9s} {r['delay_ticks']:6d} {r['status']:13s} {f(m.get('force_err_rms_n')):>10s} "
+              f"{f(m.get('pos_err_rms_mm')):>9s} {f(c.get('pos_cmd_err_rms_mm')):>8s} "
+              f"{f(m.get('transparency_err_rms_n')):>10s}")
+    for mk, s in study["summary"].items():
+        print(f"{mk}: ok up to {s['ok_up_to_ticks']} ticks; bounds first exceeded at "
+              f"{s['first_degraded_ticks']}; lost contact from {s['first_lost_contact_ticks']}; "
+              f"diverged from {s['first_diverged_ticks']}")
+
+
+def main(args) -> int:
+    """``teleop study delay``; ``args`` as from ``add_arguments`` (missing ones take their
+    defaults).  Returns the exit status."""
+    from . import config
+    g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
+    what = g("what", "delay")
+    if what != "delay":
+        print(f"teleop study: unknown study {what!r} (only 'delay')", file=sys.stderr)
+        return 2
+    scenario_path = str(g("scenario", DEFAULT_SCENARIO))
+    sc = config.load(scenario_path)
+    delays = parse_delays(g("delays", DEFAULT_DELAYS))
+    masters = parse_masters(g("master", DEFAULT_MASTERS))
+    out = Path(g("out", "runs/delay-study"))
+    study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
+                        ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
+                        keep_records=bool(g("keep_records", False)), scenario_path=scenario_path)
+    _print_summary(study)
+    print(f"wrote {out / 'study.json'} and {out / 'delay_study.png'} ({study['wall_time_s']:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m common.study", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    sys.exit(main(ap.parse_args()))

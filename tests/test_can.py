@@ -1,0 +1,537 @@
+"""CAN joint I/O (common/canio.py, common/joint_io.dbc): DBC round trips, rejections,
+the bus_like through python-can's virtual bus, the python-can-remote stand-in across
+processes, bus timing.  SocketCAN tests run only where vcan0 exists."""
+from __future__ import annotations
+
+import math
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from common import canio, schema
+from common.rtclock import monotonic_ns
+
+ROOT = Path(__file__).resolve().parent.parent
+SOCKETCAN_OK, SOCKETCAN_WHY = canio.socketcan_available("vcan0")
+
+
+def _chan():
+    return f"test-{uuid.uuid4().hex[:10]}"
+
+
+def _pair(params=canio.CanParams(), run="r1", **kw):
+    ch = _chan()
+    p = canio.CanJointBus("plant", run, interface="virtual", channel=ch, params=params, **kw)
+    s = canio.CanJointBus("slave", run, interface="virtual", channel=ch, params=params, **kw)
+    return p, s, ch
+
+
+def _match(*buses, n=2000):
+    for _ in range(n):
+        if all([b.matching() for b in buses]):     # no short circuit: every bus is serviced
+            return True
+        time.sleep(0.001)
+    return False
+
+
+@pytest.fixture
+def pair():
+    p, s, ch = _pair()
+    yield p, s, ch
+    p.close()
+    s.close()
+
+
+# ---------------------------------------------------------------- the DBC
+
+def test_dbc_layout():
+    io = canio.JointIo()
+    assert io.n_joints == 2
+    assert io.node_ids == {"Controller": 127, "Drive_J0": 1, "Drive_J1": 2}
+    assert io.status.ids == [0x181, 0x182] and io.command.ids == [0x201, 0x202]
+    assert sorted(io.hb_ids) == [0x701, 0x702, 0x77F]
+    for m in io.db.messages:
+        assert m.length == 8
+    from common.nodes import LINKS
+    assert LINKS["joint_state"][0] == canio.KEY_STATE
+    assert LINKS["joint_command"][0] == canio.KEY_COMMAND
+
+
+@pytest.mark.parametrize("cpr,lsb", [(1 << 19, 1e-3), (4096, 0.01), (1 << 24, 2.5e-4)])
+def test_scale_and_range_patched_from_parameters(cpr, lsb):
+    io = canio.JointIo(canio.CanParams(counts_per_rev=cpr, torque_lsb_nm=lsb, torque_max_nm=50.0))
+    for s in io.status.signals:
+        assert s.scale == 2 * math.pi / cpr
+        assert s.maximum <= 1000.0 and s.minimum >= -1000.0
+        # range ends are representable: an integer number of counts, inside int32
+        for end in (s.minimum, s.maximum):
+            r = end / s.scale
+            assert abs(r - round(r)) < 1e-6 and -2 ** 31 <= round(r) < 2 ** 31
+        assert 0 <= min(1000.0, (2 ** 31 - 1) * s.scale) - s.maximum < s.scale   # int32 caps 2^24
+    for s in io.command.signals:
+        assert s.scale == lsb
+        assert s.maximum <= 50.0 and 50.0 - s.maximum < lsb
+
+
+def test_round_trip_equals_quantised_value():
+    rng = random.Random(5)
+    for params in (canio.CanParams(), canio.CanParams(counts_per_rev=4096, torque_lsb_nm=0.05)):
+        io = canio.JointIo(params)
+        for _ in range(300):
+            q = rng.uniform(-10, 10)
+            tau = rng.uniform(-90, 90)
+            j = rng.randrange(2)
+            for kind, v in (("status", q), ("command", tau)):
+                data, sat = io.encode(kind, j, v, 7, 3)
+                assert not sat and len(data) == 8
+                k2, j2, dec, lo, ctr = io.decode(io.kind(kind).ids[j], data)
+                assert (k2, j2, lo, ctr) == (kind, j, 7, 3)
+                expect = io.quantise(kind, [v, v])[j]
+                assert dec == expect
+                lsb = io.kind(kind).signals[j].scale
+                assert abs(dec - v) <= lsb / 2 * (1 + 1e-9)
+                assert dec == round(v / lsb) * lsb or abs(dec - round(v / lsb) * lsb) < 1e-12
+
+
+def test_quantisation_matches_plant_encoder():
+    """The CAN position equals the plant's own encoder rounding for the same counts/rev."""
+    cpr = 1 << 19
+    io = canio.JointIo(canio.CanParams(counts_per_rev=cpr))
+    lsb = 2.0 * math.pi / cpr
+    rng = random.Random(1)
+    for _ in range(500):
+        q = rng.uniform(-3.5, 3.5)
+        plant = round(q / lsb) * lsb                  # plant_proc.plant.ContactPlant.measure
+        assert io.quantise_state([q, q])[0] == plant
+        # an already quantised value passes unchanged
+        assert io.quantise_state([plant, plant])[0] == plant
+
+
+def test_saturation_at_the_range_ends():
+    io = canio.JointIo(canio.CanParams(torque_max_nm=20.0))
+    for kind in ("status", "command"):
+        s = io.kind(kind).signals[0]
+        for v, end in ((1e9, s.maximum), (-1e9, s.minimum), (s.maximum, s.maximum),
+                       (s.minimum, s.minimum)):
+            data, sat = io.encode(kind, 0, v, 0, 0)
+            assert sat == (abs(v) == 1e9)
+            assert io.decode(io.kind(kind).ids[0], data)[2] == end
+            assert io.quantise(kind, [v, v])[0] == end
+    assert io.command.signals[1].maximum == 20.0
+
+
+def test_counter_and_tick_wrap_through_the_bus():
+    p, s, _ = _pair(first_tick=65536 - 150)
+    try:
+        assert _match(p, s)
+        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
+        cs = schema.Codec(schema.JOINT_STATE, "r1")
+        ticks = range(65536 - 150, 65536 + 200)          # 350 frames per id: counter wraps too
+        for k in ticks:
+            pub(cs.encode(k, 0, monotonic_ns(), (0.001 * (k % 100), -1.0)))
+        got = [cs.decode(r).tick for r in sub.drain()]
+        assert got == list(ticks)
+        assert s.counts["counter"] == 0 and s.counts["delivered"] == len(ticks)
+        assert p._tx_ctr == [350 % 256] * 2
+    finally:
+        p.close()
+        s.close()
+
+
+# ---------------------------------------------------------------- the bus_like
+
+def test_schema_message_through_virtual_bus_is_the_quantised_original(pair):
+    p, s, _ = pair
+    assert _match(p, s)
+    io = p.io
+    ps, sc = p.publisher(canio.KEY_STATE), s.publisher(canio.KEY_COMMAND)
+    ssub, psub = s.subscriber(canio.KEY_STATE, depth=4096), p.subscriber(canio.KEY_COMMAND, depth=4096)
+    cs, cc = schema.Codec(schema.JOINT_STATE, "r1"), schema.Codec(schema.JOINT_COMMAND, "r1")
+    rng = random.Random(3)
+    for k in range(200):
+        q = (rng.uniform(-3, 3), rng.uniform(-3, 3))
+        tau = (rng.uniform(-120, 120), rng.uniform(-30, 30))    # some beyond +-100: saturated
+        t_send = monotonic_ns()
+        ps(cs.encode(k, 1000 + k, t_send, q))
+        d = cs.decode(ssub.recv(5.0))
+        assert d.tick == k and d.send_ns == t_send
+        assert d.values == io.quantise_state(q)
+        lsb = io.status.signals[0].scale
+        assert all(v == round(x / lsb) * lsb for v, x in zip(d.values, q))
+        sc(cc.encode(k, k, t_send + 1, tau))
+        e = cc.decode(psub.recv(5.0))
+        assert e.tick == k and e.send_ns == t_send + 1
+        assert e.values == io.quantise_command(tau)
+        assert all(abs(v) <= 100.0 for v in e.values)
+    assert s.counts["saturated"] > 0
+    for b in (p, s):
+        assert all(b.counts[r] == 0 for r in canio.REASONS)
+    assert p.stats()["tx_bits_per_frame_mean"] is not None
+
+
+def test_each_rejection_reason_is_counted_and_not_applied(pair):
+    p, s, ch = pair
+    assert _match(p, s)
+    io = s.io
+    sub = s.subscriber(canio.KEY_STATE, depth=4096)
+    cs = schema.Codec(schema.JOINT_STATE, "r1")
+    raw = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
+    ids = io.status.ids
+    now = time.monotonic()
+
+    def send(fid, data, **kw):
+        raw.send(can.Message(arbitration_id=fid, data=data, is_extended_id=kw.pop("ext", False),
+                             timestamp=now, check=False, **kw))
+
+    def good(k, j, ctr, q=0.5):
+        send(ids[j], io.encode("status", j, q, k, ctr)[0])
+
+    def delivered():
+        return [cs.decode(r) for r in sub.drain()]
+
+    try:
+        good(0, 0, 0)
+        good(0, 1, 0)
+        assert [d.tick for d in delivered()] == [0]
+        send(0x123, bytes(8))                                        # unknown id
+        send(0x181, bytes(8), ext=True)                              # extended id
+        send(0x655, bytes(8))
+        send(ids[0], io.encode("status", 0, 0.5, 1, 1)[0][:7])       # wrong length
+        send(ids[0], io.encode("status", 0, 0.5, 1, 1)[0] + b"\0")   # (9 bytes: not classic)
+        send(0, b"", is_error_frame=True)                            # error frame
+        s.matching()
+        c = s.counts
+        assert c["unknown_id"] == 3 and c["length"] == 2 and c["error_frame"] == 1
+        # counter jump: joint 0 expects 1, gets 5 -> rejected; then 6 accepted (resync)
+        good(1, 0, 5)
+        good(1, 1, 1)
+        assert delivered() == [] and c["counter"] == 1
+        good(2, 0, 6, q=1.0)
+        good(2, 1, 2, q=1.0)
+        got = delivered()
+        assert [d.tick for d in got] == [2] and got[0].values == io.quantise_state((1.0, 1.0))
+        assert c["incomplete"] == 1                                   # tick 1 never completed
+        # out of range: a raw value beyond the DBC maximum
+        big = int(io.status.signals[0].maximum / io.status.signals[0].scale) + 10
+        send(ids[0], io.encode_raw("status", 0, big, 3, 7))
+        send(ids[1], io.encode("status", 1, 0.1, 3, 3)[0])
+        assert delivered() == [] and c["range"] == 1
+        # stale: tick 2 again (counters continuing), after tick 2 was delivered
+        good(2, 0, 8)
+        s.matching()                                                  # services the bus
+        assert c["stale"] == 1
+        # duplicate: joint 1 twice for tick 4 (counter consistent)
+        good(4, 1, 4)
+        good(4, 1, 5)
+        s.matching()
+        assert c["duplicate"] == 1
+        good(4, 0, 9)
+        assert [d.tick for d in delivered()] == [4]
+        assert c["incomplete"] == 2                                   # tick 3 (joint 0 rejected)
+        # frames of this node's own direction and heartbeats of another run are ignored
+        send(0x201, io.encode("command", 0, 1.0, 5, 0)[0])
+        send(0x701, io.encode_heartbeat(io.hb_drives[0], 0, 12345, 0))
+        s.matching()
+        assert c["ignored"] == 1 and c["foreign_run"] == 1
+        assert c["delivered"] == 3
+    finally:
+        raw.shutdown()
+
+
+def test_latest_mode_depth_timeout_wake_and_close(pair):
+    p, s, _ = pair
+    assert _match(p, s)
+    pub = p.publisher(canio.KEY_STATE)
+    cs = schema.Codec(schema.JOINT_STATE, "r1")
+    sub = s.subscriber(canio.KEY_STATE, mode="latest")
+    assert sub.depth == 1 and sub.try_recv() is None
+    assert sub.recv(0.01) is None                                      # timeout
+    for k in range(5):
+        pub(cs.encode(k, k, monotonic_ns(), (0.1 * k, 0.0)))
+    assert cs.decode(sub.recv(1.0)).tick == 4
+    assert s.counts["overflow"] == 4
+    # wake from another thread returns b"" (the runtime's watchdog wake-up)
+    threading.Timer(0.05, sub.wake).start()
+    assert sub.recv(None) == b""
+    # close from another thread ends a blocked recv with None
+    threading.Timer(0.05, s.close).start()
+    assert sub.recv(None) is None
+    assert sub.try_recv() is None and sub.drain() == []
+
+
+def test_presence_and_stopped():
+    ch = _chan()
+    p = canio.CanJointBus("plant", "rp", interface="virtual", channel=ch)
+    try:
+        pub = p.publisher(canio.KEY_STATE)
+        assert not pub.matching
+        other = canio.CanJointBus("slave", "another-run", interface="virtual", channel=ch)
+        s = canio.CanJointBus("slave", "rp", interface="virtual", channel=ch)
+        assert _match(p, s)
+        assert not other.matching()
+        assert other.counts["foreign_run"] > 0
+        for _ in range(50):                       # let the three-way handshake finish
+            p.matching(), s.matching()
+            time.sleep(0.002)
+        assert p.established and s.established
+        n = p.counts["heartbeats_tx"]
+        for _ in range(20):
+            p.matching(), s.matching()
+            time.sleep(0.002)
+        assert p.counts["heartbeats_tx"] == n     # no heartbeats once established
+        s.close()
+        for _ in range(100):
+            if not pub.matching:
+                break
+            time.sleep(0.002)
+        assert not pub.matching                   # the slave said Stopped
+        other.close()
+    finally:
+        p.close()
+
+
+def test_api_checks():
+    p, s, _ = _pair()
+    try:
+        with pytest.raises(ValueError):
+            p.publisher(canio.KEY_COMMAND)
+        with pytest.raises(ValueError):
+            p.subscriber(canio.KEY_STATE)
+        with pytest.raises(ValueError):
+            s.subscriber(canio.KEY_STATE, mode="newest")
+        with pytest.raises(ValueError):
+            p.publisher(canio.KEY_STATE)(b"garbage")
+    finally:
+        p.close()
+        s.close()
+    with pytest.raises(ValueError):
+        canio.CanJointBus("master", "r")
+    with pytest.raises(ValueError):
+        canio.open_can_bus("udp_multicast", "239.0.0.1")
+    with pytest.raises(ValueError):
+        canio.open_can_bus("remote", "ws://10.0.0.1:1234/")
+    with pytest.raises(ValueError):
+        canio.make_server(0, "x", host="0.0.0.0")
+    with pytest.raises(ValueError):
+        canio.CanParams(counts_per_rev=0)
+    assert canio.resolve_joint_io("can") == ("socketcan" if SOCKETCAN_OK else "remote")
+    assert canio.resolve_joint_io("virtual") == "virtual"
+
+
+def test_params_from_scenario():
+    from common import config
+    sc = config.load(ROOT / "scenarios" / "paper.toml")
+    prm = canio.params_from_scenario(sc)
+    cpr = sc.plant.encoder_counts_per_rev
+    assert prm.counts_per_rev == (cpr or 1 << 19)
+    assert canio.params_from_scenario(sc, torque_lsb_nm=0.01).torque_lsb_nm == 0.01
+
+
+# ---------------------------------------------------------------- bus timing
+
+def _frame_bits_reference(can_id, data):
+    """Bit by bit, straight from the CAN rules (slow)."""
+    bits = [0] + [(can_id >> (10 - i)) & 1 for i in range(11)] + [0, 0, 0]
+    bits += [(len(data) >> (3 - i)) & 1 for i in range(4)]
+    bits += [(b >> (7 - i)) & 1 for b in data for i in range(8)]
+    bits += [(canio.crc15(bits) >> (14 - i)) & 1 for i in range(15)]
+    out, run, last = [], 0, None
+    for b in bits:
+        out.append(b)
+        run = run + 1 if b == last else 1
+        last = b
+        if run == 5:
+            out.append(1 - b)
+            last, run = 1 - b, 1
+    return len(out) + 13
+
+
+def test_frame_bits_exact_and_bounds():
+    assert canio.crc15([(c >> (7 - i)) & 1 for c in b"123456789" for i in range(8)]) == 0x059E
+    assert canio.frame_bits_bounds(8) == (111, 135)
+    assert canio.frame_bits_bounds(0) == (47, 55)
+    rng = random.Random(2)
+    cases = [(0, bytes(8)), (0x7FF, b"\xff" * 8), (0x181, b"\x0f" * 8), (0x201, b"")]
+    cases += [(rng.randrange(0x800), bytes(rng.randrange(256) for _ in range(rng.randrange(9))))
+              for _ in range(300)]
+    for fid, data in cases:
+        n = canio.frame_bits(fid, data)
+        assert n == _frame_bits_reference(fid, data)
+        lo, hi = canio.frame_bits_bounds(len(data))
+        assert lo <= n <= hi
+
+
+def test_bus_load_paper_scenario():
+    fast = canio.bus_load(4, 1e-3, 1_000_000)
+    slow = canio.bus_load(4, 1e-3, 500_000)
+    assert fast["frames_per_s"] == 4000
+    assert fast["load"] == pytest.approx({"best": 0.444, "worst": 0.540})
+    assert slow["load"] == pytest.approx({"best": 0.888, "worst": 1.080})
+    assert fast["tick_wire_time_us"] == pytest.approx({"best": 444.0, "worst": 540.0})
+
+
+def test_emulated_frame_time_delays_delivery_by_the_wire_time():
+    prm = canio.CanParams(emulate_frame_time=True, bitrate_bps=125_000)
+    p, s, _ = _pair(params=prm)
+    try:
+        assert _match(p, s)
+        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE)
+        cs = schema.Codec(schema.JOINT_STATE, "r1")
+        t = monotonic_ns() + 10_000_000_000             # a send time in the future: not yet ready
+        pub(cs.encode(0, 0, t, (0.3, 0.4)))
+        assert sub.try_recv() is None                   # frames arrived, the wire is still busy
+        ready, tick, _ = sub._q[0]
+        bits = [canio.frame_bits(fid, p.io.encode("status", j, v, 0, 0)[0])
+                for j, (fid, v) in enumerate(zip(p.io.status.ids, (0.3, 0.4)))]
+        # the two frames of the tick back to back on a 125 kbit/s wire: 8 us per bit
+        assert tick == 0 and ready - t == int(bits[0] * 8000.0) + int(bits[1] * 8000.0)
+        # the plant's own frames occupy its model of the wire: a command sent at the same
+        # time queues behind the two status frames and its own two frames
+        cc = schema.Codec(schema.JOINT_COMMAND, "r1")
+        s.publisher(canio.KEY_COMMAND)(cc.encode(0, 0, t, (1.0, 2.0)))
+        psub = p.subscriber(canio.KEY_COMMAND)
+        assert psub.try_recv() is None
+        cbits = [canio.frame_bits(fid, s.io.encode("command", j, v, 0, 0)[0])
+                 for j, (fid, v) in enumerate(zip(s.io.command.ids, (1.0, 2.0)))]
+        assert psub._q[0][0] - t == sum(int(b * 8000.0) for b in bits + cbits)
+    finally:
+        p.close()
+        s.close()
+
+
+# ---------------------------------------------------------------- the remote stand-in
+
+def _listening_addresses(port):
+    out = set()
+    for path in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(path).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            f = ln.split()
+            addr, st = f[1], f[3]
+            if st == "0A" and int(addr.rsplit(":", 1)[1], 16) == port:
+                out.add(addr.rsplit(":", 1)[0])
+    return out
+
+
+def test_remote_server_subprocess_two_client_processes():
+    """Server process on a free loopback port; the slave side runs in a second process
+    (echo: every state tick comes back as a command tick), this process is the plant."""
+    run = f"rt{os.getpid()}"
+    srv, url = canio.start_server_process(0, f"teleop-{run}")
+    echo = None
+    p = None
+    try:
+        port = int(url.rsplit(":", 1)[1].strip("/"))
+        assert _listening_addresses(port) == {"0100007F"}          # 127.0.0.1 only
+        n = 100
+        echo = subprocess.Popen([sys.executable, "-m", "common.canio", "_echo", "--url", url,
+                                 "--run-id", run, "--ticks", str(n)], cwd=str(ROOT))
+        p = canio.CanJointBus("plant", run, interface="remote", channel=url)
+        pub, sub = p.publisher(canio.KEY_STATE), p.subscriber(canio.KEY_COMMAND, depth=4096)
+        for _ in range(3000):
+            if pub.matching:
+                break
+            time.sleep(0.005)
+        assert pub.matching
+        cs, cc = schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run)
+        for k in range(n):
+            q = (0.25 + 0.001 * k, -1.5)
+            t_send = monotonic_ns()
+            pub(cs.encode(k, k, t_send, q))
+            d = cc.decode(sub.recv(10.0))
+            assert d.tick == k and d.send_ns == t_send              # timestamps preserved
+            qq = p.io.quantise_state(q)                             # echo: tau = 1e-3 * q(quantised)
+            assert d.values == p.io.quantise_command(tuple(1e-3 * v for v in qq))
+        assert echo.wait(20) == 0
+        assert all(p.counts[r] == 0 for r in canio.REASONS)
+    finally:
+        if p is not None:
+            p.close()
+        if echo is not None and echo.poll() is None:
+            canio.stop_process(echo)
+        canio.stop_process(srv)
+    assert srv.returncode is not None
+
+
+def test_remote_server_thread_two_client_objects():
+    server, thread, url = canio.start_server_thread(0, _chan())
+    p = s = None
+    try:
+        p = canio.CanJointBus("plant", "rt2", interface="remote", channel=url)
+        s = canio.CanJointBus("slave", "rt2", interface="remote", channel=url)
+        assert _match(p, s)
+        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE)
+        cs = schema.Codec(schema.JOINT_STATE, "rt2")
+        pub(cs.encode(0, 0, monotonic_ns(), (0.123456, -0.654321)))
+        d = cs.decode(sub.recv(10.0))
+        assert d.tick == 0 and d.values == p.io.quantise_state((0.123456, -0.654321))
+    finally:
+        for b in (p, s):
+            if b is not None:
+                b.close()
+        server.shutdown()
+        server.server_close()
+        thread.join(5)
+
+
+# ---------------------------------------------------------------- SocketCAN
+
+socketcan = pytest.mark.skipif(not SOCKETCAN_OK, reason=f"SocketCAN vcan0 unavailable: {SOCKETCAN_WHY}")
+
+
+@socketcan
+def test_socketcan_vcan0_round_trip():
+    run = f"sc{os.getpid()}"
+    p = canio.CanJointBus("plant", run, interface="socketcan", channel="vcan0")
+    s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0")
+    try:
+        assert _match(p, s)
+        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
+        cs = schema.Codec(schema.JOINT_STATE, run)
+        for k in range(50):
+            q = (0.01 * k, -0.02 * k)
+            pub(cs.encode(k, k, monotonic_ns(), q))
+            d = cs.decode(sub.recv(5.0))
+            assert d.tick == k and d.values == p.io.quantise_state(q)
+    finally:
+        p.close()
+        s.close()
+
+
+@socketcan
+def test_socketcan_rejects_foreign_frames():
+    run = f"sc2{os.getpid()}"
+    s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0", presence=False)
+    raw = can.Bus(interface="socketcan", channel="vcan0")
+    try:
+        raw.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
+        for _ in range(100):
+            s.matching()
+            if s.counts["unknown_id"]:
+                break
+            time.sleep(0.005)
+        assert s.counts["unknown_id"] >= 1
+    finally:
+        raw.shutdown()
+        s.close()
+
+
+def test_setup_vcan_script_reports():
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "setup_vcan.sh"), "--check"],
+                       capture_output=True, text=True, timeout=20)
+    text = r.stdout + r.stderr
+    if SOCKETCAN_OK:
+        assert r.returncode == 0 and "vcan0" in text
+    else:
+        assert r.returncode != 0 and "vcan0" in text
