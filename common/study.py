@@ -351,7 +351,7 @@ def plot(study: dict, path) -> None:
             ax.axhline(BOUNDS[key], color="0.5", ls="--", lw=1)
         ax.set_yscale("log")
         ax.set_xscale("symlog", linthresh=max(1, min(pos, default=1)), linscale=0.5)
-        ax.set_xlim(0, max(delays + [1]) * 1.4)
+        ax.set_xlim(-0.6, max(delays + [1]) * 1.4)
         ax.set_xticks(delays)
         ax.set_xticklabels([str(d) for d in delays], fontsize=8, rotation=45 if len(delays) > 8 else 0)
         ax.minorticks_off()
