@@ -84,7 +84,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import can
@@ -513,7 +513,7 @@ class CanSubscription:
             raw = self._pop_ready(now)
             if raw is not None:
                 return raw
-            if self.closed or bus.closed:
+            if self.closed or bus.closed or bus.broken:
                 return None
             if self._wake is not None:
                 raw, self._wake = self._wake, None
@@ -528,9 +528,7 @@ class CanSubscription:
                 if wait < 200_000:
                     sleep_until_ns(self._q[0][0] if deadline is None else min(self._q[0][0], deadline))
                     continue
-            if not bus._pump(wait / 1e9):
-                if bus.closed:
-                    return None
+            bus._pump(wait / 1e9)
 
     def drain(self) -> list[bytes]:
         """Every complete tick buffered now, oldest first (also in latest mode)."""
@@ -590,6 +588,7 @@ class CanJointBus:
         self._bits_sampled = 0
         self._frames_sampled = 0
         self.closed = False
+        self.broken = ""              # why the python-can bus failed (server gone, ...)
         self._rx_lock = threading.RLock()
         self._tx_lock = threading.Lock()
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -661,8 +660,16 @@ class CanJointBus:
         bpf = self._bits_sampled / self._frames_sampled if self._frames_sampled else None
         return {"role": self.role, "interface": str(self.interface),
                 "channel": str(getattr(self.can, "channel_info", "")), "counts": c,
+                "broken": self.broken or None,
                 "tx_bits_per_frame_mean": bpf, "tx_frames_sampled": self._frames_sampled,
                 "params": asdict(self.params), "encoding": self.io.describe()}
+
+    def bus_load(self, period_s: float) -> dict:
+        """:func:`bus_load` of this joint I/O (2 frames per joint per tick) at the
+        configured bitrate, with the measured mean frame length when there is one."""
+        bpf = self._bits_sampled / self._frames_sampled if self._frames_sampled else None
+        return bus_load(2 * self.io.n_joints, period_s, self.params.bitrate_bps,
+                        bits_per_frame=bpf)
 
     def close(self) -> None:
         """Close the subscription (wakes a blocked recv within 20 ms), send a Stopped
@@ -683,7 +690,12 @@ class CanJointBus:
                 try:
                     self.can.shutdown()
                 except Exception:
-                    pass
+                    # e.g. the remote server is gone: mark the bus shut down anyway, so that
+                    # python-can's __del__ does not try again
+                    try:
+                        can.BusABC.shutdown(self.can)
+                    except Exception:
+                        pass
 
     def __enter__(self):
         return self
@@ -768,7 +780,7 @@ class CanJointBus:
         them, service the presence handshake.  False when nothing arrived."""
         got = False
         with self._rx_lock:
-            if self.closed:
+            if self.closed or self.broken:
                 return False
             try:
                 msg = self.can.recv(timeout_s)
@@ -785,7 +797,7 @@ class CanJointBus:
                     return False
                 self.counts["bus_errors"] += 1
                 if type(e).__name__ != "RemoteError":   # server-reported error: not fatal
-                    self.closed = True
+                    self.broken = f"{type(e).__name__}: {e}"
                     if self._sub is not None:
                         self._sub.close()
                     return False

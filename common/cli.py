@@ -95,6 +95,8 @@ def main(argv=None) -> int:
     st.add_argument("--join-timeout", type=float, default=60.0)
     st.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
                     help="SCHED_FIFO priority for the three processes (root); off by default")
+    st.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
+                    help="authenticated sessions and access control (docs/security.md)")
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true")

@@ -30,6 +30,9 @@ def parse(name: str, argv=None):
     p.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock")
     p.add_argument("--endpoint", action="append", default=[], metavar="NAME=ENDPOINT",
                    help="listen endpoint of a process (repeat for each); default: derived from the run id")
+    p.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
+                   help="Zenoh authentication and access control (docs/security.md): only the "
+                        "slave may publish joint torques, only the master master commands, ...")
     p.add_argument("--allow-remote", action="store_true",
                    help="allow non-loopback endpoints (cross-host runs; see README)")
     p.add_argument("--peer-timeout", type=float, default=30.0,
@@ -61,7 +64,7 @@ def main(name: str, argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if name == "plant":
         (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))
-    sched = {"timer_slack_1ns": rtclock.set_timer_slack_ns(1)}
+    sched = {"timer_slack_1ns": rtclock.set_timer_slack_ns(1), "secure": args.secure or "off"}
     if args.sched_fifo:
         sched["sched_fifo"] = rtclock.set_sched_fifo(args.sched_fifo)
     if args.cpu:
@@ -70,7 +73,16 @@ def main(name: str, argv=None) -> int:
     from .runtime import ProcessRunner, RunError
     from .system import build
     from .transport import Bus, mesh_endpoints
-    eps = mesh_endpoints(None, args.run_id, NAMES, transport=args.transport)
+    sec = None
+    if args.secure:
+        from . import security
+        try:
+            sec = security.ensure(args.run_id, out, auth=args.secure)
+        except (ValueError, OSError) as e:
+            log(f"{name}: error: cannot set up --secure: {e}")
+            return 2
+    eps = mesh_endpoints(None, args.run_id, NAMES,
+                         transport=sec.endpoint_transport if sec and sec.auth == "tls" else args.transport)
     for item in args.endpoint:
         k, _, v = item.partition("=")
         if k not in NAMES or not v:
@@ -81,7 +93,8 @@ def main(name: str, argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     runner = None
     try:
-        bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote)
+        bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote,
+                       **(sec.mesh_kwargs(name) if sec else {}))
         node = make_node(name, build(sc))
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer)

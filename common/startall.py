@@ -29,6 +29,8 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout):
         c += ["--viewer"]
     if args.sched_fifo:
         c += ["--sched-fifo", str(args.sched_fifo)]
+    if getattr(args, "secure", None):
+        c += ["--secure", args.secure]
     if getattr(args, "pin", False):
         # plant and slave share CPU 0 (their round trip is on every tick's critical path;
         # measured faster on one CPU), the master gets CPU 1
@@ -55,11 +57,19 @@ def _stop(procs, sig=signal.SIGTERM, grace_s=5.0):
             p.wait()
 
 
-def _progress_bus(run_id, transport):
-    """A connect-only Zenoh session to the three listeners, for status events."""
+def _progress_bus(run_id, transport, out=None, secure=None):
+    """A connect-only Zenoh session to the three listeners, for status events (as the
+    ``observer`` user, which may only subscribe, when the run is secured)."""
     from .transport import Bus, mesh_endpoints
-    eps = mesh_endpoints(None, run_id, NAMES, transport=transport)
-    bus = Bus(run_id, role="connect", endpoints=[], connect=list(eps.values()))
+    if secure:
+        from . import security
+        sec = security.ensure(run_id, out, auth=secure)
+        names = tuple(NAMES) + ("observer",)
+        eps = mesh_endpoints(None, run_id, names, transport=sec.endpoint_transport)
+        bus = Bus.mesh(run_id, "observer", names, endpoints=eps, **sec.mesh_kwargs("observer"))
+    else:
+        eps = mesh_endpoints(None, run_id, NAMES, transport=transport)
+        bus = Bus(run_id, role="connect", endpoints=[], connect=list(eps.values()))
     return bus, bus.subscriber("ctl/events", mode="fifo", depth=1024)
 
 
@@ -103,7 +113,7 @@ def main(args) -> int:
             procs[name] = subprocess.Popen(cmd, stdout=logs[name], stderr=subprocess.STDOUT,
                                            start_new_session=True, cwd=os.getcwd())
         try:
-            bus, sub = _progress_bus(run_id, args.transport)
+            bus, sub = _progress_bus(run_id, args.transport, out, getattr(args, "secure", None))
         except Exception as e:  # progress is a convenience; the run goes on without it
             print(f"(no live progress: {e})", file=sys.stderr)
         status: dict[str, dict] = {}
@@ -163,6 +173,9 @@ def main(args) -> int:
         rc = 1
     elif interrupted:
         rc = 130
+    if getattr(args, "secure", None):
+        import shutil
+        shutil.rmtree(out / "secrets", ignore_errors=True)      # per-run credentials: done
     write_run_summary(out, args.mode)
     try:
         from . import report

@@ -455,6 +455,9 @@ def test_remote_server_subprocess_two_client_processes():
             assert d.values == p.io.quantise_command(tuple(1e-3 * v for v in qq))
         assert echo.wait(20) == 0
         assert all(p.counts[r] == 0 for r in canio.REASONS)
+        # the server goes away: a blocked recv ends with None, the bus says why
+        canio.stop_process(srv)
+        assert sub.recv(10.0) is None and p.broken
     finally:
         if p is not None:
             p.close()
