@@ -18,7 +18,7 @@ def cmd_sim(args) -> int:
     from . import report, sim
     sc = _scenario(args.scenario)
     out = Path(args.out or f"runs/{sc.run.name}-reference")
-    info = sim.run_reference(sc, out, progress=not args.quiet)
+    info = sim.run_reference(sc, out, progress=not args.quiet, joint_io=args.joint_io)
     m = report.report(out, figs=not args.no_figures)
     print(f"run directory: {out}")
     print(f"{info['ticks']} ticks in {info['wall_time_s']:.2f} s wall "
@@ -71,6 +71,8 @@ def main(argv=None) -> int:
     s.add_argument("--out", help="run directory (default runs/<name>-reference)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--no-figures", action="store_true")
+    s.add_argument("--joint-io", choices=["zenoh", "can"], default="zenoh",
+                   help="can: quantise the joint I/O as the CAN frames do (the reference of a CAN run)")
     s.set_defaults(fn=cmd_sim)
     r = sub.add_parser("report", help="metrics.json and figures from a run directory")
     r.add_argument("run_dir")
@@ -97,6 +99,10 @@ def main(argv=None) -> int:
                     help="SCHED_FIFO priority for the three processes (root); off by default")
     st.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
                     help="authenticated sessions and access control (docs/security.md)")
+    st.add_argument("--joint-io", choices=["zenoh", "can", "socketcan", "remote"], default="zenoh",
+                    help="slave<->plant joint I/O over CAN (docs/can.md); can = SocketCAN vcan0 "
+                         "where it exists, else the cross-process python-can-remote stand-in")
+    st.add_argument("--can-channel", help="SocketCAN interface (default vcan0)")
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true")

@@ -327,6 +327,19 @@ class Safety(_S, kw_only=True):
     stop_damping_nms: NonNeg = 5.0                 # protective stop: tau = -B q2hat
 
 
+class Can(_S, kw_only=True):
+    """CAN joint I/O (docs/can.md), used when a process runs with --joint-io can.
+    counts_per_rev = 0: the plant's encoder_counts_per_rev, or 2^19 when that is 0 too."""
+
+    counts_per_rev: Annotated[int, msgspec.Meta(ge=0)] = 0
+    torque_lsb_nm: Pos = 1e-3
+    torque_max_nm: Pos = 100.0
+    q_max_rad: Pos = 1000.0
+    bitrate_bps: Annotated[int, msgspec.Meta(ge=10_000, le=8_000_000)] = 1_000_000
+    emulate_frame_time: bool = False
+    heartbeat_s: Pos = 0.02
+
+
 class Scenario(_S, kw_only=True):
     run: Run = Run()
     arm: Arm
@@ -338,6 +351,7 @@ class Scenario(_S, kw_only=True):
     links: Links = Links()
     channel: Channels = Channels()
     safety: Safety = Safety()
+    can: Can = Can()
 
     def __post_init__(self):
         n = len(self.arm.lengths_m)

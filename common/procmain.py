@@ -33,6 +33,10 @@ def parse(name: str, argv=None):
     p.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
                    help="Zenoh authentication and access control (docs/security.md): only the "
                         "slave may publish joint torques, only the master master commands, ...")
+    p.add_argument("--joint-io", choices=["zenoh", "can", "socketcan", "remote"], default="zenoh",
+                   help="transport of the slave<->plant joint I/O: Zenoh, or CAN frames from the DBC "
+                        "(can: SocketCAN vcan0 where it exists, else the python-can-remote stand-in)")
+    p.add_argument("--can-channel", help="socketcan: interface (vcan0); remote: ws://127.0.0.1:PORT/")
     p.add_argument("--allow-remote", action="store_true",
                    help="allow non-loopback endpoints (cross-host runs; see README)")
     p.add_argument("--peer-timeout", type=float, default=30.0,
@@ -92,12 +96,20 @@ def main(name: str, argv=None) -> int:
     # SIGTERM ends the run like Ctrl-C: records are closed, the summary is written
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     runner = None
+    cbus = None
     try:
+        link_buses = {}
+        if args.joint_io != "zenoh" and name in ("plant", "slave"):
+            from .canio import open_joint_bus, params_from_scenario
+            cbus = open_joint_bus(args.joint_io, name, args.run_id, args.can_channel, params_from_scenario(sc))
+            link_buses = {"joint_state": cbus, "joint_command": cbus}
+            sched["joint_io"] = f"{args.joint_io} {args.can_channel or ''}".strip()
         bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote,
                        **(sec.mesh_kwargs(name) if sec else {}))
         node = make_node(name, build(sc))
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
-                               args.join_timeout, log=log, sched=sched, viewer=args.viewer)
+                               args.join_timeout, log=log, sched=sched, viewer=args.viewer,
+                               link_buses=link_buses)
         log(f"{name}: pid {os.getpid()}, run {args.run_id}, {args.mode}, listening on {eps[name]}")
         summary = runner.run()
         t = summary["timing"]
@@ -113,3 +125,9 @@ def main(name: str, argv=None) -> int:
     finally:
         if runner is not None:
             runner.close()
+        if cbus is not None:
+            try:
+                (out / f"can_{name}.json").write_text(json.dumps(
+                    {**cbus.stats(), "bus_load": cbus.bus_load(sc.run.period_s)}, indent=1, default=str))
+            finally:
+                cbus.close()

@@ -196,7 +196,7 @@ class ProcessRunner:
             key, mt, attr = LINKS[spec.link]
             sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
             model = ChannelModel(getattr(self.sc.channel, attr), spec.link, self.sc.run.period_s)
-            wake = None
+            wake = getattr(sub, "wake", None)
             if spec.link not in self.link_buses:
                 zp = bus.session.declare_publisher(bus.key(key), allowed_destination=__import__(
                     "zenoh").Locality.SESSION_LOCAL)

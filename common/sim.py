@@ -26,7 +26,8 @@ from .record import Recorder, merge_on_tick, read_table
 from .system import build
 
 
-def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | None = None) -> dict:
+def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | None = None,
+                  joint_io: str = "zenoh") -> dict:
     """Run the three nodes of ``common.nodes`` in one process on the schedule above, with
     in-memory links that go through the same receiving end (``channel.LinkReceiver``:
     delays, emulated channel, latest-value semantics) as the multi-process runtime."""
@@ -44,6 +45,11 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
             attr = LINKS[spec.link][2]
             rx[spec.link] = LinkReceiver(spec.offset, spec.delay, spec.initial,
                                          ChannelModel(getattr(sc.channel, attr), spec.link, sc.run.period_s))
+    quant = {}
+    if joint_io != "zenoh":      # the CAN frames' quantisation of the joint I/O (common.canio)
+        from .canio import JointIo, params_from_scenario
+        jio = JointIo(params_from_scenario(sc))
+        quant = {"joint_state": jio.quantise_state, "joint_command": jio.quantise_command}
     n_ticks = sc.run.ticks
     bar = None
     if progress:
@@ -62,7 +68,8 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
                     inputs[link], ages[link] = rx[link].select(k, stamp)
                 outs, row = n.tick(k, inputs, ages)
                 for link, vals in outs.items():
-                    rx[link].offer(k, tuple(vals))
+                    q = quant.get(link)
+                    rx[link].offer(k, tuple(q(vals) if q else vals))
                 if row is not None:
                     rec.append(row)
             if bar is not None and k % 250 == 249:

@@ -19,7 +19,7 @@ from pathlib import Path
 from .nodes import NAMES
 
 
-def _cmd(name, args, run_id, out, peer_timeout, join_timeout):
+def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
     c = [sys.executable, "-m", f"{name}_proc", "--scenario", str(args.scenario), "--run-id", run_id,
          "--out", str(out), "--mode", args.mode, "--transport", args.transport,
          "--peer-timeout", str(peer_timeout), "--join-timeout", str(join_timeout)]
@@ -31,6 +31,9 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout):
         c += ["--sched-fifo", str(args.sched_fifo)]
     if getattr(args, "secure", None):
         c += ["--secure", args.secure]
+    jio = getattr(args, "joint_io_resolved", "zenoh")
+    if jio != "zenoh" and name in ("plant", "slave"):
+        c += ["--joint-io", jio] + (["--can-channel", can_url] if can_url else [])
     if getattr(args, "pin", False):
         # plant and slave share CPU 0 (their round trip is on every tick's critical path;
         # measured faster on one CPU), the master gets CPU 1
@@ -90,6 +93,17 @@ def main(args) -> int:
     join_timeout = 0.0 if skip else args.join_timeout
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
+    can_server = can_url = None
+    args.joint_io_resolved = "zenoh"
+    if getattr(args, "joint_io", "zenoh") != "zenoh":
+        from .canio import resolve_joint_io, start_server_process
+        args.joint_io_resolved = resolve_joint_io(args.joint_io, args.can_channel)
+        if args.joint_io_resolved == "remote":
+            can_server, can_url = start_server_process(0, f"teleop-{run_id}")
+            print(f"joint I/O over CAN: python-can-remote stand-in at {can_url} (no SocketCAN here)")
+        else:
+            can_url = args.can_channel or "vcan0"
+            print(f"joint I/O over CAN: SocketCAN {can_url}")
     if args.viewer:
         # the viewer is the user's window: started detached, left open after the run
         try:
@@ -104,7 +118,7 @@ def main(args) -> int:
     bus = sub = None
     try:
         for name in NAMES:
-            cmd = _cmd(name, args, run_id, out, peer_timeout, join_timeout)
+            cmd = _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url)
             if name in skip:
                 print(f"not starting {name}; start it by hand (in a debugger or profiler) with:\n  "
                       + " ".join(shlex.quote(c) for c in cmd), flush=True)
@@ -153,6 +167,9 @@ def main(args) -> int:
         print("\ninterrupted: stopping the processes", flush=True)
     finally:
         _stop(procs)
+        if can_server is not None:
+            from .canio import stop_process
+            stop_process(can_server)
         for f in logs.values():
             f.close()
         if bus is not None:

@@ -409,3 +409,16 @@ def apparent_normal_mass(arm, q: Vec, jhat: Vec) -> float:
     j0, j1 = jx * J00 + jy * J10, jx * J01 + jy * J11
     det = H00 * H11 - H01 * H01
     return det / (H11 * j0 * j0 - 2.0 * H01 * j0 * j1 + H00 * j1 * j1)
+
+
+def normal_mode(arm, q: Vec, jhat: Vec) -> tuple[float, float]:
+    """(m_n, d_n): the device's apparent mass [kg] and joint friction [N s/m] along Jhat at
+    q, for ``linear_update_matrix(m_n, d=d_n)``.  The normal mode moves the joints along
+    w = m_n H^-1 Jhat_v^T per unit normal velocity, so d_n = w^T D w."""
+    m_n = apparent_normal_mass(arm, q, jhat)
+    H00, H01, H11, _, _, _, _, J00, J01, J10, J11, _, _ = arm.terms2(q[0], q[1], 0.0, 0.0)
+    jx, jy = jhat
+    j0, j1 = jx * J00 + jy * J10, jx * J01 + jy * J11
+    det = H00 * H11 - H01 * H01
+    w0, w1 = m_n * (H11 * j0 - H01 * j1) / det, m_n * (H00 * j1 - H01 * j0) / det
+    return m_n, arm.d[0] * w0 * w0 + arm.d[1] * w1 * w1

@@ -1,0 +1,102 @@
+"""A small delay study (common/study.py): two delays, short runs, both masters, with loss;
+study.json has the expected structure and delay_study.png is written; the argument parsing
+of ``teleop study delay``."""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import pytest
+
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(_ROOT) not in sys.path:
+    sys.path.insert(0, str(_ROOT))
+
+from common import study  # noqa: E402
+
+TICKS = 1200
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    p = argparse.ArgumentParser()
+    study.add_arguments(p)
+    args = p.parse_args(["--delays", "20,0", "--master", "ideal,physical,literal", "--loss", "0.05",
+                         "--ticks", str(TICKS), "--out", str(out), "--quiet"])
+    assert study.main(args) == 0
+    return out, json.loads((out / "study.json").read_text())
+
+
+def test_study_json_structure(result):
+    out, s = result
+    assert s["study"] == "delay" and s["mode"] == "reference"
+    assert "bit for bit" in s["note"]
+    assert s["delays_ticks"] == [0, 20] and s["masters"] == ["ideal", "physical", "literal"]
+    assert s["ticks"] == TICKS and s["period_s"] == 0.001
+    assert s["loss"] == {"kind": "bernoulli", "p": 0.05, "seed": 1,
+                         "links": ["master_to_slave", "slave_to_master"]}
+    assert set(s["bounds"]) == {"pos_err_rms_mm", "force_err_rms_n", "transparency_err_rms_n"}
+    assert len(s["runs"]) == 6
+    for r in s["runs"]:
+        assert set(r) >= {"master", "delay_ticks", "delay_s", "round_trip_s", "status", "reason",
+                          "metrics", "checks", "wall_time_s", "run_dir"}
+        assert r["status"] in ("ok", "degraded", "lost_contact", "diverged")
+        assert r["round_trip_s"] == pytest.approx(2 * r["delay_s"])
+        d = out / r["run_dir"]
+        assert (d / "metrics.json").exists() and (d / "scenario.json").exists()
+        assert not (d / "record.arrows").exists()                 # dropped unless --keep-records
+        sc = json.loads((d / "scenario.json").read_text())
+        assert sc["master"]["kind"] == r["master"]
+        assert sc["links"]["master_to_slave"] == sc["links"]["slave_to_master"] == r["delay_ticks"]
+        assert sc["channel"]["master_to_slave"]["loss"] == {**sc["channel"]["master_to_slave"]["loss"],
+                                                            "kind": "bernoulli", "p": 0.05}
+    for mk in s["masters"]:
+        assert set(s["summary"][mk]) == {"ok_up_to_ticks", "first_degraded_ticks",
+                                         "first_lost_contact_ticks", "first_diverged_ticks",
+                                         "stops_working_ticks"}
+    assert (out / "delay_study.png").stat().st_size > 10000
+
+
+def test_study_statuses(result):
+    _, s = result
+    by = {(r["master"], r["delay_ticks"]): r for r in s["runs"]}
+    for mk in ("ideal", "physical"):
+        for d in (0, 20):
+            r = by[(mk, d)]
+            assert r["status"] in ("ok", "degraded"), r["reason"]
+            assert r["checks"]["finite"] and r["metrics"]["contact_lost_ticks"] == 0
+            assert r["metrics"]["force_err_rms_n"] < 2.0
+        # delay adds lag: the same-tick position error grows, the received-command one less
+        assert by[(mk, 20)]["metrics"]["pos_err_rms_mm"] > by[(mk, 0)]["metrics"]["pos_err_rms_mm"]
+    for d in (0, 20):
+        assert by[("literal", d)]["status"] == "diverged"
+    assert s["summary"]["literal"]["first_diverged_ticks"] == 0
+    assert s["summary"]["ideal"]["first_diverged_ticks"] is None
+
+
+def test_classify():
+    ok_checks = {"finite": True, "protective_stop": False, "first_contact_lost_tick": None}
+    good = {"force_err_max_n": 2.0, "contact_lost_ticks": 0, "pos_err_rms_mm": 0.05,
+            "force_err_rms_n": 0.2, "transparency_err_rms_n": 0.1}
+    assert study.classify(good, ok_checks, None)[0] == "ok"
+    assert study.classify({**good, "force_err_rms_n": 0.6}, ok_checks, None)[0] == "degraded"
+    assert study.classify({**good, "contact_lost_ticks": 3}, ok_checks, None)[0] == "lost_contact"
+    assert study.classify({**good, "force_err_max_n": 500.0}, ok_checks, None)[0] == "diverged"
+    assert study.classify(good, {**ok_checks, "finite": False, "first_nonfinite_tick": 9}, None)[0] == "diverged"
+    assert study.classify(None, None, "ValueError: math domain error")[0] == "diverged"
+
+
+def test_argument_parsing():
+    assert study.parse_delays("0,5, 10,5") == [0, 5, 10]
+    assert study.parse_masters("all") == ["ideal", "physical", "literal"]
+    for bad in ("", "-1", "a,b"):
+        with pytest.raises(ValueError, match="--delays"):
+            study.parse_delays(bad)
+    with pytest.raises(ValueError, match="--master"):
+        study.parse_masters("ideal,hydraulic")
+    # main() accepts a namespace with only some of the arguments (the rest default)
+    ns = argparse.Namespace(what="other")
+    assert study.main(ns) == 2
