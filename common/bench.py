@@ -827,7 +827,7 @@ def _is_our_process(pid: int, run_dir: Path) -> bool:
 
 
 def run_teleop_start(children: Children, run_dir: Path, mode: str, ticks: int | None,
-                     scenario: str, progress: Progress, expect_s: float) -> dict:
+                     scenario: str, progress: Progress, expect_s: float, extra=()) -> dict:
     """``python -m common.cli start --mode MODE [--ticks N] --no-figures --out DIR``, bounded:
     after ``expect_s + 90`` s it is interrupted (SIGINT, then SIGKILL), and the three
     processes it started are stopped by the PIDs they logged."""
@@ -836,6 +836,7 @@ def run_teleop_start(children: Children, run_dir: Path, mode: str, ticks: int | 
            "--out", str(run_dir), "--scenario", str(scenario)]
     if ticks:
         cmd += ["--ticks", str(int(ticks))]
+    cmd += list(extra)
     log = open(run_dir / "start.log", "w")
     t0 = time.monotonic()
     p = children.start(cmd, stdout=log, stderr=subprocess.STDOUT)
@@ -878,12 +879,13 @@ def measure_emulator(cfg: BenchConfig, children: Children, progress: Progress, o
     errors: list[str] = []
     base = out / "emulator"
 
-    def one(key, mode, ticks, title):
+    def one(key, mode, ticks, title, extra=()):
         progress.say(f"emulator: {title}")
         t = time.monotonic()
         try:
             info = run_teleop_start(children, base / key, mode, ticks if ticks != full_ticks else None,
-                                    cfg.scenario, progress, ticks * PERIOD_NS / 1e9 * (1 if mode == "realtime" else 4))
+                                    cfg.scenario, progress, ticks * PERIOD_NS / 1e9 * (1 if mode == "realtime" else 4),
+                                    extra)
             res = summarize_run(base / key, mode=mode)
             res["run"] = info
             if not cfg.keep_rrd:       # rerun recordings (~30 MB a run): not timing data
@@ -927,6 +929,12 @@ def measure_emulator(cfg: BenchConfig, children: Children, progress: Progress, o
                        "started before and killed (by PID) after the run", "cpu_count": os.cpu_count()}
     em["realtime_load"] = res
     em["lockstep"] = one("lockstep", "lockstep", ls_ticks, f"teleop start, lock-step, {ls_ticks} ticks")
+    # the slave<->plant joint I/O as CAN frames (SocketCAN where it exists, else the
+    # python-can-remote stand-in): its link latency next to Zenoh's
+    can_ticks = min(rt_ticks, 3000)
+    em["realtime_can"] = one("realtime_can", "realtime", can_ticks,
+                             f"teleop start, real time, joint I/O over CAN, {can_ticks} ticks",
+                             ("--joint-io", "can"))
     return em, errors
 
 
@@ -940,7 +948,7 @@ def compute_ratios(floors: dict, emulator: dict) -> dict:
     zu = _get(floors, "zenoh_rtt", "unixsock") or {}
     z_rtt, z_ow = zu.get("rtt") or {}, zu.get("one_way_est") or {}
     out: dict = {}
-    for cond in ("realtime_idle", "realtime_load", "lockstep"):
+    for cond in ("realtime_idle", "realtime_load", "lockstep", "realtime_can"):
         run = emulator.get(cond)
         if not isinstance(run, dict) or "processes" not in run:
             continue
@@ -1093,13 +1101,14 @@ def render_markdown(bench: dict, images: list[str]) -> str:
             L.append(f"{key}: error {e['error']}")
         elif isinstance(e, dict):
             L.append(f"{key}: {e.get('lost', 0)} lost pings, {e.get('size_bytes')} B, paced at 1 kHz.")
-    for cond in ("realtime_idle", "realtime_load", "lockstep"):
+    for cond in ("realtime_idle", "realtime_load", "lockstep", "realtime_can"):
         r = em.get(cond)
         if not isinstance(r, dict):
             continue
         rt = cond != "lockstep"
         title = {"realtime_idle": "real time, idle", "lockstep": "lock-step",
-                 "realtime_load": "real time, under load"}[cond]
+                 "realtime_load": "real time, under load",
+                 "realtime_can": "real time, joint I/O over CAN"}[cond]
         L += ["", f"## Emulator, {title}"
               + (f" ({r['load']['processes']} CPU-burning process(es))" if r.get("load") else ""), ""]
         if r.get("error"):
@@ -1147,8 +1156,8 @@ def render_markdown(bench: dict, images: list[str]) -> str:
 def render_ratios(ra: dict) -> list[str]:
     """The ratios as small tables (columns: the emulator runs)."""
     r2 = lambda v: _f(v, "{:.2f}")  # noqa: E731
-    conds = [c for c in ("realtime_idle", "realtime_load", "lockstep") if c in ra]
-    short = {"realtime_idle": "idle", "realtime_load": "load", "lockstep": "lock-step"}
+    conds = [c for c in ("realtime_idle", "realtime_load", "lockstep", "realtime_can") if c in ra]
+    short = {"realtime_idle": "idle", "realtime_load": "load", "lockstep": "lock-step", "realtime_can": "CAN"}
     L = []
     rt = [c for c in conds if "lateness" in ra[c]]
     if rt:
@@ -1304,8 +1313,8 @@ def print_summary(bench: dict, stream=None):
     for t, z in (fl.get("zenoh_rtt") or {}).items():
         rows.append((f"  Zenoh {t} round trip", z.get("rtt") if isinstance(z, dict) else None))
     names = {"realtime_idle": "real time, idle", "realtime_load": "real time, under load",
-             "lockstep": "lock-step"}
-    for cond in ("realtime_idle", "realtime_load", "lockstep"):
+             "lockstep": "lock-step", "realtime_can": "real time, CAN joint I/O"}
+    for cond in ("realtime_idle", "realtime_load", "lockstep", "realtime_can"):
         r = em.get(cond) or {}
         if not r.get("processes"):
             continue
@@ -1323,7 +1332,7 @@ def print_summary(bench: dict, stream=None):
             pr(f"{name:34s} {'-':>6s}" + (f"  ({reason})" if reason else ""))
         else:
             pr(f"{name:34s} {o['n']:6d} " + " ".join(f"{_f(o[k]):>7s}" for k in LATENCY_KEYS[:-1]))
-    for cond in ("realtime_idle", "realtime_load", "lockstep"):
+    for cond in ("realtime_idle", "realtime_load", "lockstep", "realtime_can"):
         r = em.get(cond) or {}
         if not r.get("processes"):
             continue

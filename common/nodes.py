@@ -103,8 +103,10 @@ class PlantNode(Node):
                 tau = tuple(-b * v for v in self.state.qd)
             else:
                 tau = inputs["joint_command"]
-            lim = sf.tau_max_nm
-            tau = tuple(max(-m, min(m, t)) for t, m in zip(tau, lim))   # drive saturation
+            m0, m1 = sf.tau_max_nm                          # drive saturation
+            t0, t1 = tau
+            if not (-m0 <= t0 <= m0 and -m1 <= t1 <= m1):
+                tau = (max(-m0, min(m0, t0)), max(-m1, min(m1, t1)))
             self.state, truth = self.p.step(self.state, tau)
             row = (k - 1, (k - 1) * self.dt) + truth + tuple(tau) + (
                 1.0 if self.safe else 0.0, float(ages.get("joint_command", 0)))
@@ -156,14 +158,19 @@ class SlaveNode(Node):
             self.hold = None
         self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]), mc)
         if not self.stopped:
+            w0, w1 = self.state.obs.q2hat
+            vmax = sf.speed_max_rad_s
             if fb.lambda_hat > sf.contact_force_max_n:
                 self.stopped = f"contact force estimate {fb.lambda_hat:.1f} N > {sf.contact_force_max_n:g} N"
-            elif max(abs(v) for v in self.state.obs.q2hat) > sf.speed_max_rad_s:
-                self.stopped = f"joint speed estimate above {sf.speed_max_rad_s:g} rad/s"
+            elif not (-vmax <= w0 <= vmax and -vmax <= w1 <= vmax):
+                self.stopped = f"joint speed estimate above {vmax:g} rad/s"
         if self.stopped:                      # protective stop: brake on the estimated speed
             b = sf.stop_damping_nms
             tau = tuple(-b * v for v in self.state.obs.q2hat)
-        tau = tuple(max(-lim, min(lim, t)) for t, lim in zip(tau, sf.tau_max_nm))
+        m0, m1 = sf.tau_max_nm
+        t0, t1 = tau
+        if not (-m0 <= t0 <= m0 and -m1 <= t1 <= m1):
+            tau = (max(-m0, min(m0, t0)), max(-m1, min(m1, t1)))
         outs = {"slave_feedback": _fb_values(fb)}
         no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
         if not no_state:                      # no joint state: stop commanding

@@ -12,6 +12,7 @@ being written.  Read it with one line:
 """
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -52,33 +53,38 @@ class Recorder:
         _warm_up()
         self._sink = pa.OSFile(str(self.path), "wb")
         self._w = ipc.new_stream(self._sink, self.schema)
-        self._rows: list[tuple] = []
+        # rows are packed into a preallocated buffer (1 us a row; np.array of tuples: 2 us)
+        self._row = struct.Struct(f"<{len(self.columns)}d")
+        self._buf = bytearray(self._row.size * flush_ticks)
+        self._n = 0
         self.flush_ticks = flush_ticks
         self.rows_written = 0
         self.on_flush = on_flush      # called with {column: array} of each written batch
 
     def append(self, row: tuple):
         """``row`` = (tick, t_s, *values) in column order."""
-        self._rows.append(row)
-        if len(self._rows) >= self.flush_ticks:
+        try:
+            self._row.pack_into(self._buf, self._n * self._row.size, *row)
+        except struct.error:
+            raise ValueError(f"record row has {len(row)} values, expected {len(self.columns)} "
+                             f"numbers") from None
+        self._n += 1
+        if self._n >= self.flush_ticks:
             self.flush()
 
     def flush(self):
-        if not self._rows:
+        if not self._n:
             return
-        try:
-            m = np.array(self._rows, dtype=np.float64)
-        except ValueError:
-            raise ValueError(f"record rows must each hold {len(self.columns)} numbers") from None
-        if m.ndim != 2 or m.shape[1] != len(self.columns):
-            raise ValueError(f"record row has {m.shape[-1]} values, expected {len(self.columns)}")
-        arrays = [pa.array(m[:, 0].astype(np.int64))] + [pa.array(m[:, i]) for i in range(1, m.shape[1])]
+        m = np.frombuffer(self._buf, dtype="<f8", count=self._n * len(self.columns)).reshape(
+            self._n, len(self.columns))
+        mt = np.ascontiguousarray(m.T)          # one column per row: zero-copy into Arrow
+        arrays = [pa.array(mt[0].astype(np.int64))] + [pa.array(mt[i]) for i in range(1, mt.shape[0])]
         self._w.write_batch(pa.record_batch(arrays, schema=self.schema))
         self._sink.flush()
         if self.on_flush is not None:
-            self.on_flush({c: m[:, i] for i, c in enumerate(self.columns)})
-        self.rows_written += len(self._rows)
-        self._rows = []
+            self.on_flush({c: mt[i] for i, c in enumerate(self.columns)})
+        self.rows_written += self._n
+        self._n = 0
 
     def close(self):
         if self._w is None:

@@ -26,6 +26,28 @@ from .record import Recorder, merge_on_tick, read_table
 from .system import build
 
 
+class _DelayLine:
+    """LinkReceiver's result for messages offered in stamp order without a channel model
+    (the reference run's in-memory links): the message stamped ``stamp`` if it was sent
+    (a node in a safe state may send nothing), else the last one, with its age."""
+
+    def __init__(self, initial):
+        self.initial = self.last = tuple(initial)
+        self.last_stamp = -1
+        self.buf = {}
+
+    def offer(self, stamp, values):
+        self.buf[stamp] = values
+
+    def select(self, k, stamp):
+        if stamp < 0:
+            return self.initial, 0
+        v = self.buf.pop(stamp, None)
+        if v is not None:
+            self.last, self.last_stamp = v, stamp
+        return self.last, stamp - self.last_stamp
+
+
 def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | None = None,
                   joint_io: str = "zenoh") -> dict:
     """Run the three nodes of ``common.nodes`` in one process on the schedule above, with
@@ -43,8 +65,10 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     for n in nodes:
         for spec in n.inputs:
             attr = LINKS[spec.link][2]
-            rx[spec.link] = LinkReceiver(spec.offset, spec.delay, spec.initial,
-                                         ChannelModel(getattr(sc.channel, attr), spec.link, sc.run.period_s))
+            model = ChannelModel(getattr(sc.channel, attr), spec.link, sc.run.period_s)
+            # fed in stamp order, without loss: a plain delay line gives LinkReceiver's result
+            rx[spec.link] = (LinkReceiver(spec.offset, spec.delay, spec.initial, model) if model.active
+                             else _DelayLine(spec.initial))
     quant = {}
     if joint_io != "zenoh":      # the CAN frames' quantisation of the joint I/O (common.canio)
         from .canio import JointIo, params_from_scenario
@@ -55,23 +79,29 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=n_ticks, unit="tick", desc="teleop sim", mininterval=0.5)
-    recs = [Recorder(out / f"record_{n.name}.arrows", n.columns(), sc.run.flush_ticks,
+    # in one process the batches can be larger (a flush costs ~0.5 ms whatever its size);
+    # the merged record.arrows is written in batches of run.flush_ticks as usual
+    recs = [Recorder(out / f"record_{n.name}.arrows", n.columns(), max(sc.run.flush_ticks, 1000),
                      {"mode": "reference", "process": n.name, "run": sc.run.name}) for n in nodes]
     t0 = time.perf_counter()
+    plan = [(n.tick, n.needed, rec.append, n.last) for n, rec in zip(nodes, recs)]
+    offer = {link: r.offer for link, r in rx.items()}
+    if quant:
+        for link, q in quant.items():
+            offer[link] = (lambda o, q: lambda k, v: o(k, tuple(q(v))))(offer[link], q)
     try:
         for k in range(n_ticks + 1):
-            for n, rec in zip(nodes, recs):
-                if k > n.last:
+            for tick, needed, append, last in plan:
+                if k > last:
                     continue
                 inputs, ages = {}, {}
-                for link, stamp in n.needed(k).items():
+                for link, stamp in needed(k).items():
                     inputs[link], ages[link] = rx[link].select(k, stamp)
-                outs, row = n.tick(k, inputs, ages)
+                outs, row = tick(k, inputs, ages)
                 for link, vals in outs.items():
-                    q = quant.get(link)
-                    rx[link].offer(k, tuple(q(vals) if q else vals))
+                    offer[link](k, vals)
                 if row is not None:
-                    rec.append(row)
+                    append(row)
             if bar is not None and k % 250 == 249:
                 bar.update(250)
     finally:

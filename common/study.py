@@ -147,13 +147,15 @@ def classify(metrics: dict | None, checks: dict | None, error: str | None) -> tu
     """(status, reason) of one run (module docstring)."""
     if error is not None:
         return "diverged", f"the run raised: {error}"
+    lost = checks.get("first_contact_lost_tick")
+    first = f" (contact lost from tick {lost})" if lost is not None else ""
     if not checks["finite"]:
-        return "diverged", f"non-finite state from tick {checks['first_nonfinite_tick']}"
+        return "diverged", f"non-finite state from tick {checks['first_nonfinite_tick']}{first}"
     if checks["protective_stop"]:
-        return "diverged", f"slave protective stop at tick {checks['first_protective_stop_tick']}"
+        return "diverged", f"slave protective stop at tick {checks['first_protective_stop_tick']}{first}"
     fmax = metrics.get("force_err_max_n")
     if fmax is None or fmax > FORCE_BLOWUP_N:
-        return "diverged", f"force error blow-up (max {fmax} N > {FORCE_BLOWUP_N:g} N)"
+        return "diverged", f"force error blow-up (max {fmax} N > {FORCE_BLOWUP_N:g} N){first}"
     if metrics.get("contact_lost_ticks", 0) > 0:
         return "lost_contact", (f"{metrics['contact_lost_ticks']} ticks off the surface, first at "
                                 f"tick {checks['first_contact_lost_tick']}")

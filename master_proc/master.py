@@ -21,7 +21,8 @@ Per tick (period dt), inputs: slave feedback (lambda_hat, Jhat, x_s).  Order:
  2. lambda_v from the normal balance
  3. qd_m from the solve above; q_m += dt qd_m (explicit Euler)
  4. x_sa: exact discretisation of (27), x_sa += (1 - exp(-eta dt)) (x_s - x_sa)
- 5. q_m projected onto Jhat (x(q_m) - x_sa) = 0 (two Newton steps): pinned exactly
+ 5. q_m projected onto Jhat (x(q_m) - x_sa) = 0 (one Newton step: the residual is of
+    second order in a correction of ~1 um, below 1e-12 m): pinned
  6. integrals int e_m, dF_vd (36), dF_vs (33) by Euler
 Output (a function of the state only): the master command x_m, xd_m (the velocity of the
 last step), lambda_sd(t).
@@ -156,7 +157,7 @@ class IdealMaster:
         n0, n1 = q0 + dt * u0, q1 + dt * u1
         fa = self.fa
         sa0n, sa1n = sa0 + fa * (xs - sa0), sa1 + fa * (ys - sa1)
-        for _ in range(2 if render else 0):                            # pin to the virtual surface
+        for _ in range(1 if render else 0):                            # pin to the virtual surface
             _, _, _, _, _, xn, yn, K00, K01, K10, K11, _, _ = arm.terms2(n0, n1, 0.0, 0.0)
             phi = jx * (xn - sa0n) + jy * (yn - sa1n)
             g0, g1 = jx * K00 + jy * K10, jx * K01 + jy * K11

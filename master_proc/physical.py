@@ -101,9 +101,10 @@ class PhysicalMaster:
 
     # The virtual surface's own acceleration xdd_sa = eta (xd_s_hat - xd_sa) in phidd (29)
     # would make the device's normal acceleration follow the slave's *estimated*
-    # acceleration with gain eta = 500 /s, a loop through the channel: measured, it diverges
-    # within 30 ticks at zero delay.  The device treats the surface as moving at constant
-    # velocity over a tick (xdd_sa = 0); True restores the term for experiments.
+    # acceleration with gain eta = 500 /s, a loop through the channel: measured at zero
+    # delay, the slave's protective stop fires at tick 11 and the state is non-finite at tick
+    # 36.  The device treats the surface as moving at constant velocity over a tick
+    # (xdd_sa = 0); True restores the term for experiments.
     surface_accel = False
 
     def __init__(self, arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, alpha, xi, wn,
@@ -321,7 +322,7 @@ def linear_update_matrix(m: float, *, update: str = "implicit", iterations: int 
                          constraint: bool = True, m_model: float | None = None, beta: float = 1.0,
                          dt: float = 1e-3):
     """The tick map x[k+1] = A x[k] of ``PhysicalMaster.step`` linearised along one task
-    direction, as a 7x7 matrix (docs/master.md, "Why it is stable").
+    direction, as a 7x7 matrix (docs/master.md section 3).
 
     Along the estimated normal (``constraint = True``) the device is a mass ``m`` (its
     apparent mass 1/(Jhat_v H^-1 Jhat_v^T)) with friction ``d`` (cancelled with the velocity

@@ -10,9 +10,10 @@ that makes (2) consistent (docs/model.md):
 
     lambda = -(J_phi H^-1 J_phi^T)^-1 [J_phi H^-1 (tau - N) + Jdot_phi qd + 2 a phidot + b^2 phi]
 
-(a, b: optional Baumgarte terms).  After every substep in contact, q and qd are projected
-back onto the constraint (one Newton step on phi, a mass-weighted velocity projection), so
-the tip stays on the surface to rounding.  The contact is unilateral: when the multiplier
+(a, b: optional Baumgarte terms).  At the start of every substep in contact, q and qd are
+projected back onto the constraint (one Newton step on phi, a mass-weighted velocity
+projection) when |phi| or |phidot| exceeds 1e-10 m (m/s), so the tip stays on the surface
+to 0.1 nm.  The contact is unilateral: when the multiplier
 would pull (lambda < -release_threshold) the tip leaves the surface and moves freely; when
 phi becomes negative again the tip re-contacts with a perfectly inelastic impact (the
 normal velocity is removed by the impulse H^-1 J_phi^T mu).
@@ -24,9 +25,17 @@ the ground truth of the tick (qd, x, lambda, phi, contact, true normal) for reco
 from __future__ import annotations
 
 import math
+from math import cos, sin
 from typing import NamedTuple
 
 from common.linalg import Vec
+
+
+# drift of the constraint beyond which the state is projected back (checked at the start of
+# each substep with the evaluation RK4 needs anyway; RK4 with the exact constraint
+# acceleration drifts by ~1e-15 a step, so the projection runs only rarely)
+PROJECT_TOL_M = 1e-10
+PROJECT_TOL_M_S = 1e-10
 
 
 class PlantState(NamedTuple):
@@ -46,6 +55,7 @@ class ContactPlant:
         self.arm, self.surf = arm, surface
         self.n = arm.n
         self._t2 = arm.terms2
+        self._k2 = arm.k2
         self._sev = surface.eval
         self.dt = float(dt)
         self.m = int(substeps)
@@ -82,12 +92,19 @@ class ContactPlant:
         (q0, q1), (v0, v1), contact = st
         t0, t1 = tau
         lam_start = 0.0
+        ev0 = None
         acc = self._accel
         h = self.h
         h2, h6 = 0.5 * h, h / 6.0
         for i in range(self.m):
             if contact:
                 a0, a1, lam = acc(q0, q1, v0, v1, t0, t1, True)
+                if i == 0:
+                    ev0 = self._last_ev       # surface at the tick's start, for the truth row
+                if self.project and (abs(self._last_ev[2]) > PROJECT_TOL_M
+                                     or abs(self._phid) > PROJECT_TOL_M_S):
+                    q0, q1, v0, v1 = self._project(q0, q1, v0, v1, 1)
+                    a0, a1, lam = acc(q0, q1, v0, v1, t0, t1, True)
                 if lam < -self.release:
                     contact, lam = False, 0.0
                     a0, a1, _ = acc(q0, q1, v0, v1, t0, t1, False)
@@ -106,17 +123,15 @@ class ContactPlant:
             q1 += h6 * (v1 + 2.0 * u1 + 2.0 * w1 + z1)
             v0 += h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
             v1 += h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
-            if contact:
-                if self.project:
-                    q0, q1, v0, v1 = self._project(q0, q1, v0, v1, 1)
-            else:
+            if not contact:
                 x = self.arm.fk((q0, q1))
                 if self.surf.phi(x) < 0.0:
                     q0, q1, v0, v1 = self._project(q0, q1, v0, v1, 3)
                     contact = True
-        x0 = self.arm.fk(st.q)
-        ev = self._sev(x0[0], x0[1])
-        truth = st.q + st.qd + x0 + (lam_start, ev[0], 1.0 if st.contact else 0.0, ev[1], ev[2])
+        if ev0 is None:
+            x0 = self.arm.fk(st.q)
+            ev0 = (x0[0], x0[1]) + self._sev(x0[0], x0[1])
+        truth = st.q + st.qd + (ev0[0], ev0[1], lam_start, ev0[2], 1.0 if st.contact else 0.0, ev0[3], ev0[4])
         return PlantState((q0, q1), (v0, v1), contact), truth
 
     def truth_columns(self) -> list[str]:
@@ -131,23 +146,43 @@ class ContactPlant:
         return (a0, a1), lam
 
     def _accel(self, q0, q1, v0, v1, t0, t1, contact):
-        H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, jd0, jd1 = self._t2(q0, q1, v0, v1)
+        # PlanarArm.terms2 written out (four calls a tick make the call overhead count);
+        # tests/test_plant.py checks the result against an independent numpy evaluation
+        M00, M01, M11, l0, l1, g0, g1, d0, d1 = self._k2
+        c1, s1 = cos(q0), sin(q0)
+        c12, s12 = cos(q0 + q1), sin(q0 + q1)
+        m01 = M01 * cos(q1)
+        kk = -M01 * sin(q1)
+        w0 = v0 * v0
+        w1 = (v0 + v1) * (v0 + v1)
+        ca1 = -kk * w0
+        gg1 = g1 * c12
+        H01 = m01 + M11
+        H00 = M00 + 2.0 * m01 + M11
+        H11 = M11
+        r1 = t1 - (ca1 + gg1 + d1 * v1)
+        r0 = t0 - (kk * w1 + ca1 + g0 * c1 + gg1 + d0 * v0)
         det = H00 * H11 - H01 * H01
-        r0, r1 = t0 - N0, t1 - N1
         a0 = (H11 * r0 - H01 * r1) / det
         a1 = (H00 * r1 - H01 * r0) / det
         if not contact:
             return a0, a1, 0.0
-        phi, nx, ny, hxx, hxy, hyy = self._sev(x, y)
+        lc1, ls1, lc12, ls12 = l0 * c1, l0 * s1, l1 * c12, l1 * s12
+        x, y = lc1 + lc12, ls1 + ls12
+        phi, nx, ny, hxx, hxy, hyy = ev = self._sev(x, y)
+        self._last_ev = (x, y, phi, nx, ny)
+        J00, J01, J10, J11 = -ls1 - ls12, -ls12, x, lc12
         j0 = nx * J00 + ny * J10                 # J_phi = n^T J
         j1 = nx * J01 + ny * J11
+        self._phid = j0 * v0 + j1 * v1
         xd = J00 * v0 + J01 * v1
         yd = J10 * v0 + J11 * v1
-        jdq = hxx * xd * xd + 2.0 * hxy * xd * yd + hyy * yd * yd + nx * jd0 + ny * jd1
-        w0 = (H11 * j0 - H01 * j1) / det         # H^-1 J_phi^T
-        w1 = (H00 * j1 - H01 * j0) / det
-        lam = -(j0 * a0 + j1 * a1 + jdq + self.a2 * (j0 * v0 + j1 * v1) + self.b2 * phi) / (j0 * w0 + j1 * w1)
-        return a0 + w0 * lam, a1 + w1 * lam, lam
+        jdq = (hxx * xd * xd + 2.0 * hxy * xd * yd + hyy * yd * yd
+               - nx * (lc1 * w0 + lc12 * w1) - ny * (ls1 * w0 + ls12 * w1))
+        w0_ = (H11 * j0 - H01 * j1) / det        # H^-1 J_phi^T
+        w1_ = (H00 * j1 - H01 * j0) / det
+        lam = -(j0 * a0 + j1 * a1 + jdq + self.a2 * (j0 * v0 + j1 * v1) + self.b2 * phi) / (j0 * w0_ + j1 * w1_)
+        return a0 + w0_ * lam, a1 + w1_ * lam, lam
 
     def _project(self, q0, q1, v0, v1, newton: int):
         """Newton steps on phi(q) = 0 (minimum-norm), then remove the normal velocity with

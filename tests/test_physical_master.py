@@ -11,7 +11,9 @@
 from __future__ import annotations
 
 import math
+import os
 import pathlib
+import signal
 import subprocess
 import sys
 import uuid
@@ -319,11 +321,22 @@ def test_lockstep_physical_master_with_delays_equals_reference(tmp_path):
     ref = tmp_path / "ref"
     sim.run_reference(config.load(scen), ref, progress=False, ticks=ticks)
     run = tmp_path / "mp"
-    r = subprocess.run([sys.executable, "-m", "common.cli", "start", "--scenario", str(scen),
-                        "--mode", "lockstep", "--ticks", str(ticks), "--out", str(run),
-                        "--run-id", f"tmpphys{uuid.uuid4().hex[:8]}", "--no-figures"],
-                       cwd=_ROOT, capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    log = tmp_path / "start.log"
+    with open(log, "wb") as f:
+        p = subprocess.Popen([sys.executable, "-m", "common.cli", "start", "--scenario", str(scen),
+                              "--mode", "lockstep", "--ticks", str(ticks), "--out", str(run),
+                              "--run-id", f"tmpphys{uuid.uuid4().hex[:8]}", "--no-figures"],
+                             cwd=_ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             start_new_session=True)
+        try:
+            rc = p.wait(180)          # only so that a broken run cannot hang the suite
+        except subprocess.TimeoutExpired:
+            rc = None
+        finally:
+            if p.poll() is None:      # our own process group only
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(30)
+    assert rc == 0, log.read_text(errors="replace")[-3000:]
     diffs, n, only = diff_runs(ref, run)
     assert n == ticks and only == []
     assert {c: v for c, v in diffs.items() if v != 0.0} == {}

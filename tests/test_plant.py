@@ -258,7 +258,7 @@ def test_frictionless_bilateral_contact_conserves_kinetic_energy():
         st, truth = plant.step(st, (0.0, 0.0))
         lams.append(truth[idx["lambda_s_n"]])
     assert st.contact
-    assert abs(circ.phi(arm.fk(st.q))) < 1e-12
+    assert abs(circ.phi(arm.fk(st.q))) < 1.01e-10      # the projection tolerance (plant.PROJECT_TOL_M)
     assert kinetic_energy(arm, st) == pytest.approx(e0, rel=1e-7)
     assert min(lams) < 0.0     # the convex outside needs a pull: it is held bilaterally
 
