@@ -238,19 +238,8 @@ class Children:
 
     @staticmethod
     def stop(p: subprocess.Popen, sig=signal.SIGTERM, grace_s: float = 3.0):
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, sig)
-            except ProcessLookupError:
-                pass
-            try:
-                p.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait()
+        from .procutil import stop_groups
+        stop_groups([p], sig, grace_s)
 
     def stop_all(self):
         for p in self.procs:

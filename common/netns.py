@@ -365,22 +365,8 @@ def process_cmd(name: str, args, run_id: str, out: Path, eps: dict[str, str]) ->
 
 
 def _stop(procs: dict[str, subprocess.Popen], grace_s: float = 5.0) -> None:
-    for p in procs.values():
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGTERM)      # its own session: pgid == pid
-            except ProcessLookupError:
-                pass
-    end = time.monotonic() + grace_s
-    for p in procs.values():
-        try:
-            p.wait(max(0.0, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait(10)
+    from .procutil import stop_groups
+    stop_groups(procs.values(), grace_s=grace_s)
 
 
 def link_latency(out: Path) -> dict[str, dict]:

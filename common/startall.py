@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from .nodes import NAMES
+from .procutil import stop_groups
 
 
 def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
@@ -42,22 +43,7 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
 
 
 def _stop(procs, sig=signal.SIGTERM, grace_s=5.0):
-    for p in procs.values():
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, sig)
-            except ProcessLookupError:
-                pass
-    end = time.monotonic() + grace_s
-    for p in procs.values():
-        try:
-            p.wait(max(0.0, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
+    stop_groups(procs.values(), sig, grace_s)
 
 
 def _progress_bus(run_id, transport, out=None, secure=None):

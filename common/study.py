@@ -388,9 +388,10 @@ def _print_summary(study: dict) -> None:
               f"{f(m.get('pos_err_rms_mm')):>9s} {f(c.get('pos_cmd_err_rms_mm')):>8s} "
               f"{f(m.get('transparency_err_rms_n')):>10s}")
     for mk, s in study["summary"].items():
-        print(f"{mk}: ok up to {s['ok_up_to_ticks']} ticks; bounds first exceeded at "
-              f"{s['first_degraded_ticks']}; lost contact from {s['first_lost_contact_ticks']}; "
-              f"diverged from {s['first_diverged_ticks']}")
+        print(f"{mk}: within the bounds up to {s['ok_up_to_ticks']} ticks; each bound first exceeded "
+              f"at {s['first_degraded_ticks']}; stops working (lost contact or diverged) from "
+              f"{s['stops_working_ticks']} ticks (lost contact: {s['first_lost_contact_ticks']}, "
+              f"diverged: {s['first_diverged_ticks']})")
 
 
 def main(args) -> int:
