@@ -115,6 +115,11 @@ def main(argv=None) -> int:
     from .netns import add_arguments, dispatch
     add_arguments(nn)
     nn.set_defaults(fn=dispatch)
+    sd = sub.add_parser("study", help="studies (delay: sweep the master<->slave delay, lock-step)")
+    sd.add_argument("what", choices=["delay"])
+    from .study import add_arguments as study_args
+    study_args(sd)
+    sd.set_defaults(fn=lambda a: __import__("common.study", fromlist=["main"]).main(a))
     b = sub.add_parser("bench", help="latency/jitter harness (floors + emulator); "
                        "`bench compute`: per-component cost per tick")
     b.add_argument("what", nargs="?", choices=["compute"], default=None)

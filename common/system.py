@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from master_proc.master import IdealMaster
+from master_proc.physical import make_master
 from plant_proc.plant import ContactPlant
 from slave_proc.controller import MasterCommand, SlaveController, SlaveFeedback
 
@@ -45,7 +46,7 @@ class System:
 def build(sc) -> System:
     plant = ContactPlant.from_scenario(sc)
     slave = SlaveController.from_scenario(sc)
-    master = IdealMaster.from_scenario(sc) if sc.master.kind == "ideal" else __import__("master_proc.physical").physical.make_master(sc)
+    master = IdealMaster.from_scenario(sc) if sc.master.kind == "ideal" else make_master(sc)
     x0 = tuple(sc.human.path.start_m)
     q0 = plant.arm.ik(x0, -1 if sc.slave.controller.elbow == "up" else 1)
     return System(sc, plant, slave, master, q0, x0)

@@ -161,7 +161,7 @@ def test_unknown_key_is_rejected(path, paper_dict):
 WRONG_TYPE = [("slave.controller.k_Fis", "0.5"), ("slave.controller.K_ps", ["2000", "2000"]),
               ("run.flush_ticks", 1.5), ("plant.project", "yes"), ("human.elbow", 1),
               ("slave.observer.p", 2.5), ("arm.masses_kg", 3.9), ("surface.kind", "square"),
-              ("master.kind", "physical"), ("links.slave_to_master", "5")]
+              ("master.kind", "hydraulic"), ("links.slave_to_master", "5")]
 
 
 @pytest.mark.parametrize("path,value", WRONG_TYPE)
