@@ -81,9 +81,11 @@ class PlantNode(Node):
         self.N = s.sc.run.ticks
         self.first, self.last = 0, self.N
         self.dt = s.sc.run.period_s
+        self.sf = s.sc.safety
+        self._lag = 1 + self.inputs[0].delay
 
     def needed(self, k):
-        return {"joint_command": k - 1 - self.inputs[0].delay} if k >= 1 else {}
+        return {"joint_command": k - self._lag} if k >= 1 else {}
 
     safe = False          # latched safe state (brake), cleared only by rearm()
     safe_since = -1
@@ -94,9 +96,10 @@ class PlantNode(Node):
     def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
-            sf = self.s.sc.safety
+            sf = self.sf
             tmo = sf.plant_command_timeout_ticks
-            if tmo and ages.get("joint_command", 0) >= tmo and not self.safe:
+            age = ages["joint_command"]
+            if tmo and age >= tmo and not self.safe:
                 self.safe, self.safe_since = True, k - 1
             if self.safe:                                   # brake: zero torque with damping
                 b = sf.plant_brake_damping_nms
@@ -108,8 +111,7 @@ class PlantNode(Node):
             if not (-m0 <= t0 <= m0 and -m1 <= t1 <= m1):
                 tau = (max(-m0, min(m0, t0)), max(-m1, min(m1, t1)))
             self.state, truth = self.p.step(self.state, tau)
-            row = (k - 1, (k - 1) * self.dt) + truth + tuple(tau) + (
-                1.0 if self.safe else 0.0, float(ages.get("joint_command", 0)))
+            row = (k - 1, (k - 1) * self.dt) + truth + tau + (1.0 if self.safe else 0.0, float(age))
         out = {"joint_state": self.p.measure(self.state)} if k < self.N else {}
         return out, row
 
@@ -132,9 +134,11 @@ class SlaveNode(Node):
                        InputSpec("master_command", L.master_to_slave, _mc_values(mc_i), 0))
         self.first, self.last = 0, s.sc.run.ticks - 1
         self.dt = s.sc.run.period_s
+        self.sf = s.sc.safety
+        self._dq, self._dm = self.inputs[0].delay, self.inputs[1].delay
 
     def needed(self, k):
-        return {"joint_state": k - self.inputs[0].delay, "master_command": k - self.inputs[1].delay}
+        return {"joint_state": k - self._dq, "master_command": k - self._dm}
 
     hold = None           # (x, y, lambda_sd, tick) while the master is silent
     stopped = ""          # protective stop reason (latched until rearm)
@@ -143,11 +147,11 @@ class SlaveNode(Node):
         self.stopped = ""
 
     def tick(self, k, inputs, ages):
-        sf = self.s.sc.safety
+        sf = self.sf
         m = inputs["master_command"]
         mc = self._MC((m[0], m[1]), (m[2], m[3]), m[4])
         q = inputs["joint_state"]
-        age_m, age_q = ages.get("master_command", 0), ages.get("joint_state", 0)
+        age_m, age_q = ages["master_command"], ages["joint_state"]
         if sf.slave_master_timeout_ticks and age_m >= sf.slave_master_timeout_ticks:
             if self.hold is None:             # hold the slave's pose, ramp the force to zero
                 self.hold = (self.c.arm.fk(q), mc.lambda_sd, k)
@@ -198,17 +202,19 @@ class MasterNode(Node):
         self.N = s.sc.run.ticks
         self.first, self.last = 0, self.N
         self.dt = s.sc.run.period_s
+        self.tmo = s.sc.safety.master_feedback_timeout_ticks
+        self._lag = 1 + self.inputs[0].delay
 
     def needed(self, k):
-        return {"slave_feedback": k - 1 - self.inputs[0].delay} if k >= 1 else {}
+        return {"slave_feedback": k - self._lag} if k >= 1 else {}
 
     def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
             f = inputs["slave_feedback"]
             fb = self._FB(f[0], (f[1], f[2]), (f[3], f[4]), (f[5], f[6]))
-            age = ages.get("slave_feedback", 0)
-            tmo = self.s.sc.safety.master_feedback_timeout_ticks
+            age = ages["slave_feedback"]
+            tmo = self.tmo
             render = not (tmo and age >= tmo)       # no feedback: stop rendering force
             self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
             row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
