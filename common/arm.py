@@ -170,6 +170,15 @@ class PlanarArm:
               for a in range(n)]
         return _suffix2(Ma)
 
+    def fkj2(self, q0: float, q1: float):
+        """2-link hot path: (x, y, J00, J01, J10, J11), tip position and Jacobian."""
+        l0, l1 = self.l
+        a, b = q0 + q1, q0
+        c1, s1 = l0 * math.cos(b), l0 * math.sin(b)
+        c12, s12 = l1 * math.cos(a), l1 * math.sin(a)
+        x = c1 + c12
+        return (x, s1 + s12, -s1 - s12, -s12, x, c12)
+
     def terms2(self, q0: float, q1: float, v0: float, v1: float):
         """2-link hot path: (H00, H01, H11, N0, N1, x, y, J00, J01, J10, J11, a0, a1) with
         (a0, a1) = Jdot qd, all as plain floats (same formulas as ``terms``)."""

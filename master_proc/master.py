@@ -106,7 +106,7 @@ class IdealMaster:
     def output(self, st: MasterState, k: int) -> MasterCommand:
         """The master command of tick k: a function of the state (no feedthrough)."""
         (q0, q1), (v0, v1) = st.q, st.qd
-        _, _, _, _, _, x, y, J00, J01, J10, J11, _, _ = self.arm.terms2(q0, q1, v0, v1)
+        x, y, J00, J01, J10, J11 = self.arm.fkj2(q0, q1)
         return MasterCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), self.force(k * self.dt))
 
     def step(self, st: MasterState, fb: SlaveFeedback, k: int, render: bool = True):
@@ -127,7 +127,7 @@ class IdealMaster:
         lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
                  - self.kFih * st.dF_vd) / (self.kFv + self.kFh) if render else 0.0
         q0, q1 = st.q
-        _, _, _, _, _, xm, ym, J00, J01, J10, J11, _, _ = arm.terms2(q0, q1, 0.0, 0.0)
+        xm, ym, J00, J01, J10, J11 = arm.fkj2(q0, q1)
         j0, j1 = jx * J00 + jy * J10, jx * J01 + jy * J11              # Jhat_v
         jj = j0 * j0 + j1 * j1
         e0, e1 = q0 - q_d[0], q1 - q_d[1]
@@ -158,7 +158,7 @@ class IdealMaster:
         fa = self.fa
         sa0n, sa1n = sa0 + fa * (xs - sa0), sa1 + fa * (ys - sa1)
         for _ in range(1 if render else 0):                            # pin to the virtual surface
-            _, _, _, _, _, xn, yn, K00, K01, K10, K11, _, _ = arm.terms2(n0, n1, 0.0, 0.0)
+            xn, yn, K00, K01, K10, K11 = arm.fkj2(n0, n1)
             phi = jx * (xn - sa0n) + jy * (yn - sa1n)
             g0, g1 = jx * K00 + jy * K10, jx * K01 + jy * K11
             f = phi / (g0 * g0 + g1 * g1)

@@ -101,7 +101,7 @@ class SlaveController:
             q_sd = arm.ik(cmd.x_m, self.elbow)
         except ValueError:
             fails += 1
-        (D00, D01), (D10, D11) = arm.jacobian(q_sd)
+        _, _, D00, D01, D10, D11 = arm.fkj2(q_sd[0], q_sd[1])
         xdm0, xdm1 = cmd.xd_m
         detD = D00 * D11 - D01 * D10
         qdd0 = (D11 * xdm0 - D01 * xdm1) / detD
@@ -123,8 +123,10 @@ class SlaveController:
         obs_new = self.obs.step(obs, q, tau, ((H00, H01), (H01, H11)), (N0, N1))   # (13)-(17)
         xd_s = (J00 * w0 + J01 * w1, J10 * w0 + J11 * w1)
         fb = SlaveFeedback(lam_hat, st.jhat, (xs, ys), xd_s)
-        diag = (q + obs.qhat + obs.q2hat + sum(obs.z, ()) + (lam_hat, fx, fy) + st.jhat + tau + q_sd
-                + (e0, e1, st.dFbar) + cmd.x_m + cmd.xd_m + (lam_sd, float(fails)))
+        zs = obs.z[0] + obs.z[1] if len(obs.z) == 2 else sum(obs.z, ())
+        diag = (q0, q1, obs.qhat[0], obs.qhat[1], w0, w1) + zs + (
+            lam_hat, fx, fy, jx, jy, tau[0], tau[1], q_sd[0], q_sd[1], e0, e1, st.dFbar,
+            cmd.x_m[0], cmd.x_m[1], xdm0, xdm1, lam_sd, float(fails))
         return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tau, fb, diag
 
     def diag_columns(self) -> list[str]:

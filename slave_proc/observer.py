@@ -60,6 +60,11 @@ class GPIObserver:
         lq, lw = lam[p + 1], lam[p]
         qhat = (x0 + dt * (w0 + lq * e0), x1 + dt * (w1 + lq * e1))
         q2hat = (w0 + dt * (acc0 + z[0][0] + lw * e0), w1 + dt * (acc1 + z[0][1] + lw * e1))
+        if p == 2:                      # the paper's case, written out
+            (a0, a1), (b0, b1) = z
+            l1, l0 = lam[1], lam[0]
+            return ObserverState(qhat, q2hat, ((a0 + dt * (b0 + l1 * e0), a1 + dt * (b1 + l1 * e1)),
+                                               (b0 + dt * l0 * e0, b1 + dt * l0 * e1)))
         znew = []
         for i in range(p - 1):
             li = lam[p - 1 - i]
