@@ -116,7 +116,7 @@ class LinkReceiver:
         """Take one received message; returns a rejection reason or None."""
         if stamp <= self.last_stamp:
             return "duplicate" if stamp == self.last_stamp else "stale"
-        if stamp in self.pending or (stamp <= self.max_seen and self.model is None):
+        if stamp in self.pending:
             return "duplicate"
         if stamp > self.max_seen:
             self.max_seen = stamp

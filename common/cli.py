@@ -21,6 +21,8 @@ def cmd_sim(args) -> int:
     info = sim.run_reference(sc, out, progress=not args.quiet, joint_io=args.joint_io)
     m = report.report(out, figs=not args.no_figures)
     print(f"run directory: {out}")
+    for name, fault in info.get("faults", {}).items():
+        print(f"FAULT in {name}: {fault}")
     print(f"{info['ticks']} ticks in {info['wall_time_s']:.2f} s wall "
           f"({info['realtime_factor']:.1f}x real time)")
     _print_metrics(m)

@@ -324,7 +324,6 @@ class Safety(_S, kw_only=True):
     tau_max_nm: list[Pos] = msgspec.field(default_factory=lambda: [50.0, 50.0])   # joint torque limit
     contact_force_max_n: Pos = 150.0               # protective stop above this lambda_hat
     speed_max_rad_s: Pos = 3.0                     # protective stop above this |q2hat|
-    stop_damping_nms: NonNeg = 5.0                 # protective stop: tau = -B q2hat
 
 
 class Can(_S, kw_only=True):

@@ -41,8 +41,26 @@ class InputSpec(NamedTuple):
     offset: int         # tick k needs the message stamped k - offset - delay
 
 
+def _finite(vals) -> bool:
+    for v in vals:
+        if not (v - v == 0.0):     # False for NaN and +-inf
+            return False
+    return True
+
+
 class Node:
     name: str
+    fault = ""            # set when an output went non-finite (the process stops publishing it)
+
+    def guard(self, k: int, outs: dict) -> dict:
+        """Never send a non-finite value: drop that output (its receiver's watchdog takes it
+        to a safe state) and remember the fault, which ends the run with an error."""
+        for link, vals in list(outs.items()):
+            if not _finite(vals):
+                del outs[link]
+                if not self.fault:
+                    self.fault = f"non-finite {link} at tick {k}: {self.name} stopped sending it"
+        return outs
     inputs: tuple[InputSpec, ...]
     outputs: tuple[str, ...]
     first: int
@@ -113,7 +131,7 @@ class PlantNode(Node):
             self.state, truth = self.p.step(self.state, tau)
             row = (k - 1, (k - 1) * self.dt) + truth + tau + (1.0 if self.safe else 0.0, float(age))
         out = {"joint_state": self.p.measure(self.state)} if k < self.N else {}
-        return out, row
+        return self.guard(k, out), row
 
     def columns(self):
         return self.s.plant_columns() + ["plant_safe_state", "age_joint_command_ticks"]
@@ -168,20 +186,17 @@ class SlaveNode(Node):
                 self.stopped = f"contact force estimate {fb.lambda_hat:.1f} N > {sf.contact_force_max_n:g} N"
             elif not (-vmax <= w0 <= vmax and -vmax <= w1 <= vmax):
                 self.stopped = f"joint speed estimate above {vmax:g} rad/s"
-        if self.stopped:                      # protective stop: brake on the estimated speed
-            b = sf.stop_damping_nms
-            tau = tuple(-b * v for v in self.state.obs.q2hat)
         m0, m1 = sf.tau_max_nm
         t0, t1 = tau
         if not (-m0 <= t0 <= m0 and -m1 <= t1 <= m1):
             tau = (max(-m0, min(m0, t0)), max(-m1, min(m1, t1)))
         outs = {"slave_feedback": _fb_values(fb)}
         no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
-        if not no_state:                      # no joint state: stop commanding
-            outs["joint_command"] = tau
+        if not (no_state or self.stopped):    # no joint state / protective stop: stop commanding;
+            outs["joint_command"] = tau       # the drives' watchdog brakes on their own speed
         status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
                   1.0 if self.stopped else 0.0, float(age_q), float(age_m))
-        return outs, (k, k * self.dt) + diag + status
+        return self.guard(k, outs), (k, k * self.dt) + diag + status
 
     def columns(self):
         return self.c.diag_columns() + ["slave_hold", "slave_no_state", "slave_protective_stop",
@@ -219,7 +234,7 @@ class MasterNode(Node):
             self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
             row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
         out = {"master_command": _mc_values(self.m.output(self.state, k))} if k < self.N else {}
-        return out, row
+        return self.guard(k, out), row
 
     def columns(self):
         return self.m.diag_columns() + ["master_feedback_lost", "age_slave_feedback_ticks"]

@@ -314,6 +314,12 @@ class ProcessRunner:
                 sleep_until_ns(epoch)
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
+                if node.fault and degraded_from is None:
+                    degraded_from = k
+                    self.log(f"{node.name}: {node.fault}; running {grace} more ticks (peers' "
+                             f"watchdogs -> safe state), then stopping")
+                if degraded_from is not None and node.fault and k - degraded_from >= grace:
+                    raise RunError(node.fault)
                 if watch.dead and degraded_from is None:
                     degraded_from = k
                     self.peer_gone = {"peers": sorted(watch.dead), "tick": k, "monotonic_ns": monotonic_ns()}

@@ -119,6 +119,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     for n in nodes:
         (out / f"record_{n.name}.arrows").unlink()
     info = {"mode": "reference", "ticks": n_ticks, "wall_time_s": wall,
-            "sim_time_s": n_ticks * sc.run.period_s, "realtime_factor": n_ticks * sc.run.period_s / wall}
+            "sim_time_s": n_ticks * sc.run.period_s, "realtime_factor": n_ticks * sc.run.period_s / wall,
+            "faults": {n.name: n.fault for n in nodes if n.fault}}
     (out / "run.json").write_text(json.dumps(info, indent=1))
     return info

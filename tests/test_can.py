@@ -538,3 +538,34 @@ def test_setup_vcan_script_reports():
         assert r.returncode == 0 and "vcan0" in text
     else:
         assert r.returncode != 0 and "vcan0" in text
+
+
+def test_three_process_lockstep_over_the_remote_stand_in_equals_quantised_reference(tmp_path):
+    """`teleop start --joint-io can` (here: the python-can-remote stand-in, no SocketCAN)
+    in lock-step equals the in-process reference run with the same quantisation, bit for
+    bit; every joint I/O message crossed the CAN frames (nothing rejected)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path as _P
+
+    from common import config as _config, sim as _sim
+    from common.compare import diff_runs
+    paper = _P(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+    ticks = 800
+    out = tmp_path / "can"
+    r = subprocess.run([sys.executable, "-m", "common.cli", "start", "--mode", "lockstep", "--joint-io", "can",
+                        "--ticks", str(ticks), "--out", str(out), "--no-figures", "--scenario", str(paper)],
+                       capture_output=True, text=True, timeout=240, start_new_session=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _sim.run_reference(_config.load(paper), tmp_path / "ref", progress=False, ticks=ticks, joint_io="can")
+    d, n, _ = diff_runs(tmp_path / "ref", out)
+    assert n == ticks and all(v == 0.0 for v in d.values()), {k: v for k, v in d.items() if v}
+    _sim.run_reference(_config.load(paper), tmp_path / "ref0", progress=False, ticks=ticks)
+    d0, _, _ = diff_runs(tmp_path / "ref0", out)
+    assert d0["q_meas_rad_0"] > 0.0, "the CAN encoding quantised the joint positions"
+    for name in ("plant", "slave"):
+        stats = json.loads((out / f"can_{name}.json").read_text())
+        assert stats, name
+        meta = json.loads((out / f"meta_{name}.json").read_text())
+        assert all(not i["rejected"] for i in meta["timing"]["inputs"].values())

@@ -67,11 +67,40 @@ def test_bad_messages_are_rejected_and_never_applied(tmp_path):
     assert row["records_complete"]
 
 
-def test_killed_plant_in_real_time(tmp_path):
-    row = faults.kill_fault(PAPER, "plant", "realtime", tmp_path, ticks=20000)
+EXPECTED_FLAG = {"plant": "slave_no_state", "slave": "plant_safe_state", "master": "slave_hold"}
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("victim", ["plant", "slave", "master"])
+def test_killed_process(tmp_path, victim, mode):
+    """kill -9 of one process mid-run: the others notice, reach their safe states (the
+    record shows the watchdog's flag), exit with status 3 naming it; records survive."""
+    row = faults.kill_fault(PAPER, victim, mode, tmp_path, ticks=20000)
     d = row["detail"]
     assert row["safe_state_reached"], d
-    assert all("plant" in (e or "") for e in d["errors"].values())
+    assert all(victim in (e or "") for e in d["errors"].values())
     assert all(rc == 3 for rc in d["exit_codes"].values())
-    assert d["safe_state_flags"] == {"slave_no_state": True}
+    assert d["safe_state_flags"] == {EXPECTED_FLAG[victim]: True}
     assert row["records_complete"], d
+
+
+def test_diverging_slave_stops_commanding_and_the_plant_brakes(tmp_path):
+    """Absurd position gains make the slave's loop blow up at once: its speed estimate trips
+    the protective stop at tick 1, it stops commanding, the drives brake on their own speed
+    20 ticks after the last command, and the non-finite feedback it later computes is never
+    sent (the fault is reported)."""
+    from common import sim
+    from common.record import read_table, to_arrays
+    text = PAPER.read_text().replace("K_ps = [2000.0, 2000.0]", "K_ps = [2.0e7, 2.0e7]")
+    p = tmp_path / "unstable.toml"
+    p.write_text(text)
+    info = sim.run_reference(config.load(p), tmp_path / "run", progress=False, ticks=3000)
+    a = to_arrays(read_table(tmp_path / "run" / "record.arrows")[0])
+    stop = a["slave_protective_stop"] > 0.5
+    safe = a["plant_safe_state"] > 0.5
+    assert int(np.argmax(stop)) == 1 and stop[1:].all()
+    assert int(np.argmax(safe)) == 20 and safe[20:].all()      # last command stamped 0
+    assert np.all(a["tau_applied_nm_0"][1:20] == a["tau_applied_nm_0"][0])   # held, then braked
+    assert abs(a["qd_s_rad_s_0"][-1]) < 1e-6 and abs(a["qd_s_rad_s_1"][-1]) < 1e-6
+    assert np.all(np.isfinite(a["q_s_rad_0"]))
+    assert "slave" in info["faults"] and "non-finite" in info["faults"]["slave"]
