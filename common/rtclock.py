@@ -14,7 +14,7 @@ Everything here is Linux-first and degrades gracefully elsewhere:
   :func:`describe_scheduling` never raise: they report what was applied, or why not, so a
   process can record it in its run metadata and carry on.
 
-Linux scoping to keep in mind (see also /work/shared/PLATFORM.md):
+Linux scoping to keep in mind (see also the workplace notes on 1 kHz loops, PLATFORM.md):
 
 * Timer slack, scheduling policy and affinity are **per thread**; threads inherit them when
   they are created.  Call these before opening a Zenoh session if its I/O threads should
