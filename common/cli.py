@@ -73,8 +73,9 @@ def main(argv=None) -> int:
     s.add_argument("--out", help="run directory (default runs/<name>-reference)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--no-figures", action="store_true")
-    s.add_argument("--joint-io", choices=["zenoh", "can"], default="zenoh",
-                   help="can: quantise the joint I/O as the CAN frames do (the reference of a CAN run)")
+    s.add_argument("--joint-io", choices=["zenoh", "can", "virtual"], default="zenoh",
+                   help="can: quantise the joint I/O as the CAN frames do (the reference of a CAN "
+                        "run); virtual: send it as those frames over python-can's in-process bus")
     s.set_defaults(fn=cmd_sim)
     r = sub.add_parser("report", help="metrics.json and figures from a run directory")
     r.add_argument("run_dir")

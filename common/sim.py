@@ -48,6 +48,42 @@ class _DelayLine:
         return self.last, stamp - self.last_stamp
 
 
+def _virtual_can_links(sc, keep: list) -> dict:
+    """Joint state and joint command sent as the DBC's frames over an in-process python-can
+    ``virtual`` bus (the plant's and the slave's CanJointBus) and decoded back: the reference
+    run through the very encoding of a CAN run, frame by frame."""
+    from . import schema
+    from .canio import CanJointBus, params_from_scenario
+    params = params_from_scenario(sc)
+    chan = f"teleop-ref-{id(keep)}"
+    buses = {r: CanJointBus(r, "reference", interface="virtual", channel=chan, params=params)
+             for r in ("plant", "slave")}
+    keep.extend(buses.values())
+    out = {}
+    for link, key, mt, src, dst in (("joint_state", "plant/joint_state", schema.JOINT_STATE, "plant", "slave"),
+                                    ("joint_command", "slave/joint_command", schema.JOINT_COMMAND, "slave", "plant")):
+        codec = schema.Codec(mt, "reference")
+        pub = buses[src].publisher(key)
+        sub = buses[dst].subscriber(key, mode="fifo", depth=64)
+        state = {"k": 0}
+
+        def through(vals, codec=codec, pub=pub, sub=sub, state=state):
+            pub(codec.encode(state["k"], state["k"], 0, vals))
+            state["k"] += 1
+            got = None
+            for _ in range(1000):
+                raws = sub.drain()
+                if raws:
+                    got = codec.decode(raws[-1]).values
+                    break
+                __import__("time").sleep(0.0001)
+            if got is None:
+                raise RuntimeError("a joint I/O message was lost on the virtual CAN bus")
+            return got
+        out[link] = through
+    return out
+
+
 def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | None = None,
                   joint_io: str = "zenoh") -> dict:
     """Run the three nodes of ``common.nodes`` in one process on the schedule above, with
@@ -70,10 +106,15 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
             rx[spec.link] = (LinkReceiver(spec.offset, spec.delay, spec.initial, model) if model.active
                              else _DelayLine(spec.initial))
     quant = {}
-    if joint_io != "zenoh":      # the CAN frames' quantisation of the joint I/O (common.canio)
+    can_buses = []
+    if joint_io == "can":        # the CAN frames' quantisation of the joint I/O (common.canio)
         from .canio import JointIo, params_from_scenario
         jio = JointIo(params_from_scenario(sc))
         quant = {"joint_state": jio.quantise_state, "joint_command": jio.quantise_command}
+    elif joint_io == "virtual":  # every joint I/O message as CAN frames on python-can's virtual bus
+        quant = _virtual_can_links(sc, can_buses)
+    elif joint_io != "zenoh":
+        raise ValueError(f"joint_io must be zenoh, can or virtual, got {joint_io!r}")
     n_ticks = sc.run.ticks
     bar = None
     if progress:
@@ -107,6 +148,8 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     finally:
         for rec in recs:
             rec.close()
+        for b in can_buses:
+            b.close()
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.update(n_ticks - bar.n)

@@ -569,3 +569,18 @@ def test_three_process_lockstep_over_the_remote_stand_in_equals_quantised_refere
         assert stats, name
         meta = json.loads((out / f"meta_{name}.json").read_text())
         assert all(not i["rejected"] for i in meta["timing"]["inputs"].values())
+
+
+def test_in_process_run_over_the_virtual_bus_equals_quantised_reference(tmp_path):
+    """The reference run with every joint I/O message encoded into the DBC's frames, sent on
+    python-can's in-process virtual bus and decoded (`teleop sim --joint-io virtual`) equals
+    the run that only applies the encoding's quantisation, bit for bit."""
+    from pathlib import Path as _P
+
+    from common import config as _config, sim as _sim
+    from common.compare import diff_runs
+    sc = _config.load(_P(__file__).resolve().parent.parent / "scenarios" / "paper.toml")
+    _sim.run_reference(sc, tmp_path / "virtual", progress=False, ticks=600, joint_io="virtual")
+    _sim.run_reference(sc, tmp_path / "quant", progress=False, ticks=600, joint_io="can")
+    d, n, _ = diff_runs(tmp_path / "quant", tmp_path / "virtual")
+    assert n == 600 and all(v == 0.0 for v in d.values())
