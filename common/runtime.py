@@ -312,6 +312,9 @@ class ProcessRunner:
         try:
             if not realtime:
                 sleep_until_ns(epoch)
+            else:
+                timer.wait(node.first)
+            t_start = time.perf_counter()       # the run's wall time starts at the epoch
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
                 if node.fault and degraded_from is None:
