@@ -27,8 +27,14 @@ def load_run(run_dir: str | Path):
     sc_path = d / "scenario.json"
     sc = None
     if sc_path.exists():
+        import sys
+
         import msgspec
-        sc = msgspec.convert(json.loads(sc_path.read_text()), type=config.Scenario)
+        try:
+            sc = msgspec.convert(json.loads(sc_path.read_text()), type=config.Scenario)
+        except (msgspec.ValidationError, ValueError) as e:
+            # e.g. a run written by an older version: the record is still readable
+            print(f"warning: {sc_path} does not load ({e}); using the record alone", file=sys.stderr)
     return to_arrays(table), complete, sc
 
 

@@ -77,6 +77,23 @@ def master_torque(terms, qdd_m: Vec, jv: Vec, k_Fv: float, k_Fiv: float, dlam_vs
     return tuple(a + b - j * s for a, b, j in zip(Hq, terms.N, jv))
 
 
+def human_intent(arm, path, force, elbow: int, t: float):
+    """What the operator wants at time t (34)-(36): desired tip x_d, joints q_d = IK(x_d),
+    joint velocity qd_d = J(q_d)^-1 xd_d and desired force lambda_sd (87)."""
+    x_d, (xdd0, xdd1) = path(t)
+    q_d = arm.ik(x_d, elbow)
+    _, _, D00, D01, D10, D11 = arm.fkj2(q_d[0], q_d[1])
+    detD = D00 * D11 - D01 * D10
+    return (x_d, q_d, (D11 * xdd0 - D01 * xdd1) / detD, (D00 * xdd1 - D10 * xdd0) / detD, force(t))
+
+
+def master_command(arm, q, qd, lam_sd: float) -> MasterCommand:
+    """The command a master sends: its tip pose and velocity (no feedthrough) and lambda_sd."""
+    (q0, q1), (v0, v1) = q, qd
+    x, y, J00, J01, J10, J11 = arm.fkj2(q0, q1)
+    return MasterCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), lam_sd)
+
+
 class IdealMaster:
     def __init__(self, arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force,
                  elbow: str, dt: float):
@@ -105,23 +122,14 @@ class IdealMaster:
 
     def output(self, st: MasterState, k: int) -> MasterCommand:
         """The master command of tick k: a function of the state (no feedthrough)."""
-        (q0, q1), (v0, v1) = st.q, st.qd
-        x, y, J00, J01, J10, J11 = self.arm.fkj2(q0, q1)
-        return MasterCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), self.force(k * self.dt))
+        return master_command(self.arm, st.q, st.qd, self.force(k * self.dt))
 
     def step(self, st: MasterState, fb: SlaveFeedback, k: int, render: bool = True):
         """One tick; returns (state', diagnostics row).  ``render = False`` (no slave
         feedback: the watchdog's state) renders no force: lambda_v = 0, no virtual surface,
         the human's law (34) moves the master freely, the force integrals hold."""
         arm, dt = self.arm, self.dt
-        t = k * dt
-        x_d, (xdd0, xdd1) = self.path(t)
-        q_d = arm.ik(x_d, self.elbow)
-        (D00, D01), (D10, D11) = arm.jacobian(q_d)
-        detD = D00 * D11 - D01 * D10
-        vd0 = (D11 * xdd0 - D01 * xdd1) / detD          # qd_d = J(q_d)^-1 xd_d
-        vd1 = (D00 * xdd1 - D10 * xdd0) / detD
-        lam_sd = self.force(t)
+        x_d, q_d, vd0, vd1, lam_sd = human_intent(arm, self.path, self.force, self.elbow, k * dt)
         lam_hat = fb.lambda_hat
         jx, jy = fb.jhat
         lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs

@@ -60,7 +60,7 @@ from common.linalg import Vec
 from common.trajectory import DesiredForce, make_path
 from slave_proc.controller import MasterCommand, SlaveFeedback
 
-from .master import IdealMaster, bayo_avello_step, virtual_surface
+from .master import IdealMaster, bayo_avello_step, human_intent, master_command, virtual_surface
 
 # The default device of kind = "physical" when the scenario gives no [master.arm]: a light
 # two-link haptic device with the slave's link lengths (x_sd = x_m without scaling needs the
@@ -163,21 +163,13 @@ class PhysicalMaster:
 
     def output(self, st: PhysicalMasterState, k: int) -> MasterCommand:
         """The master command of tick k: the device's measured pose (no feedthrough)."""
-        (q0, q1), (v0, v1) = st.q, st.qd
-        _, _, _, _, _, x, y, J00, J01, J10, J11, _, _ = self.arm.terms2(q0, q1, v0, v1)
-        return MasterCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), self.force(k * self.dt))
+        return master_command(self.arm, st.q, st.qd, self.force(k * self.dt))
 
     # ------------------------------------------------------------------ one tick
     def step(self, st: PhysicalMasterState, fb: SlaveFeedback, k: int, render: bool = True):
         arm, dt = self.arm, self.dt
         t = k * dt
-        x_d, (xdd0, xdd1) = self.path(t)
-        q_d = arm.ik(x_d, self.elbow)
-        (D00, D01), (D10, D11) = arm.jacobian(q_d)
-        detD = D00 * D11 - D01 * D10
-        vd0 = (D11 * xdd0 - D01 * xdd1) / detD          # qd_d = J(q_d)^-1 xd_d
-        vd1 = (D00 * xdd1 - D10 * xdd0) / detD
-        lam_sd = self.force(t)
+        x_d, q_d, vd0, vd1, lam_sd = human_intent(arm, self.path, self.force, self.elbow, t)
         lam_hat = fb.lambda_hat
         jx, jy = fb.jhat
         xs, ys = fb.x_s
