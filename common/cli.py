@@ -20,6 +20,9 @@ def cmd_sim(args) -> int:
     out = Path(args.out or f"runs/{sc.run.name}-reference")
     info = sim.run_reference(sc, out, progress=not args.quiet, joint_io=args.joint_io)
     m = report.report(out, figs=not args.no_figures)
+    if not args.no_figures:
+        from .viz import export_reference
+        export_reference(out, out.name, sc)
     print(f"run directory: {out}")
     for name, fault in info.get("faults", {}).items():
         print(f"FAULT in {name}: {fault}")

@@ -90,7 +90,7 @@ class RerunLogger:
 
     def _scene(self, a, ticks, t):
         rr = self.rr
-        if not self._static_done and self.sc is not None and self.process == "plant":
+        if not self._static_done and self.sc is not None and self.process in ("plant", "reference"):
             surf = self.sc.surface
             if surf.kind == "circle":
                 th = np.linspace(0, 2 * np.pi, 361)
