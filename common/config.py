@@ -43,6 +43,11 @@ class Run(_S, kw_only=True):
     record_every: Annotated[int, msgspec.Meta(ge=1)] = 1
     flush_ticks: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 100
 
+    def __post_init__(self):
+        _need(self.duration_s / self.period_s <= 1e8, "duration_s",
+              f"{self.duration_s:g} s at {self.period_s:g} s per tick is more than 1e8 ticks")
+        _need(self.duration_s >= self.period_s, "duration_s", "shorter than one period")
+
     @property
     def ticks(self) -> int:
         return int(round(self.duration_s / self.period_s))
