@@ -53,7 +53,10 @@ class _Input:
         self.rx = LinkReceiver(spec.offset, spec.delay, spec.initial, model)
         self.rejected = {r: 0 for r in schema.REASONS}
         self.received = 0
-        self.latency_ns: list[int] = []          # receive time - send time (same host)
+        # receive time - send time [ns] of the messages not yet used (same host clock);
+        # the one a tick uses goes into the timing record (bounded memory on long runs)
+        self._lat: dict[int, int] = {}
+        self.used_latency_us = float("nan")
         self.k_now = 0
         self.max_lead = max_lead
 
@@ -80,7 +83,7 @@ class _Input:
             self.rejected[why] += 1
             return
         self.received += 1
-        self.latency_ns.append(now_ns - d.send_ns)
+        self._lat[d.tick] = now_ns - d.send_ns
 
     def drain(self):
         now = monotonic_ns()
@@ -105,13 +108,27 @@ class _Input:
             if raw:                                        # b"" is the watchdog's wake-up
                 self._accept(raw, monotonic_ns())
                 self.drain()
-        return self.rx.select(k, stamp)
+        return self._select(k, stamp)
 
     def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
         """Real time: the newest message usable by tick k, else the last one used."""
         self.k_now = k
         self.drain()
-        return self.rx.select(k, stamp)
+        return self._select(k, stamp)
+
+    def _select(self, k, stamp):
+        before = self.rx.last_stamp
+        out = self.rx.select(k, stamp)
+        s = self.rx.last_stamp
+        lat = self._lat
+        if s != before and s in lat:
+            self.used_latency_us = lat[s] / 1e3
+        else:
+            self.used_latency_us = float("nan")
+        if lat and s != before:
+            for t in [t for t in lat if t <= s]:
+                del lat[t]
+        return out
 
 
 class _Watchdog(threading.Thread):
@@ -284,7 +301,8 @@ class ProcessRunner:
         rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
                        {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook)
         in_links = list(self.inputs)
-        tcols = ["lateness_us", "wait_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
+        tcols = (["lateness_us", "wait_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
+                 + [f"latency_us_{l}" for l in in_links])
         trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
                         on_flush=hook)
         epoch = self.handshake()
@@ -353,7 +371,8 @@ class ProcessRunner:
                 comp = t2 - t1
                 worst_late = max(worst_late, late)
                 trec.append((k, k * dt, late / 1e3, (t1 - t0) / 1e3, comp / 1e3) + tuple(
-                    float(ages.get(l, -1)) for l in in_links))
+                    float(ages.get(l, -1)) for l in in_links) + tuple(
+                    self.inputs[l].used_latency_us if l in ages else float("nan") for l in in_links))
                 if time.monotonic() - status_t > STATUS_EVERY_S:
                     status_t = time.monotonic()
                     el = time.perf_counter() - t_start
@@ -410,7 +429,8 @@ class ProcessRunner:
         for link, inp in self.inputs.items():
             ages = a.get(f"age_ticks_{link}", np.array([]))
             ages = ages[ages >= 0] if len(ages) else ages
-            lat = np.array(inp.latency_ns) / 1e3
+            lat = a.get(f"latency_us_{link}", np.array([]))
+            lat = lat[np.isfinite(lat)] if len(lat) else lat
             timing["inputs"][link] = {
                 "fresh_input_rate": float(np.mean(ages == 0)) if len(ages) else None,
                 "age_ticks": {"p50": float(np.percentile(ages, 50)) if len(ages) else None,
