@@ -7,15 +7,10 @@ All randomness is seeded, so the tests are deterministic.
 from __future__ import annotations
 
 import math
-import pathlib
-import sys
 
 import numpy as np
 import pytest
 
-_ROOT = str(pathlib.Path(__file__).resolve().parents[1])
-if _ROOT not in sys.path:
-    sys.path.insert(0, _ROOT)
 
 from common.arm import ArmTerms, PlanarArm  # noqa: E402
 from common.linalg import solve  # noqa: E402

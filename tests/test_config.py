@@ -10,15 +10,12 @@ import copy
 import json
 import math
 import pathlib
-import sys
 import tomllib
 
 import msgspec
 import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
-if str(_ROOT) not in sys.path:
-    sys.path.insert(0, str(_ROOT))
 
 from common import config  # noqa: E402
 from common.config import ScenarioError  # noqa: E402

@@ -25,15 +25,12 @@ At a 0.5 ms period every one of these falls to 0.47-0.50 of its 1 ms value (0.25
 from __future__ import annotations
 
 import pathlib
-import sys
 import time
 
 import numpy as np
 import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
-if str(_ROOT) not in sys.path:
-    sys.path.insert(0, str(_ROOT))
 
 from common import config  # noqa: E402
 from common.continuous import OUTPUT_COLUMNS, simulate_continuous  # noqa: E402

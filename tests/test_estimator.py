@@ -9,15 +9,12 @@ from __future__ import annotations
 
 import math
 import pathlib
-import sys
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
-if str(_ROOT) not in sys.path:
-    sys.path.insert(0, str(_ROOT))
 
 from common import config  # noqa: E402
 from slave_proc.estimator import GradientEstimator  # noqa: E402

@@ -28,8 +28,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from common import netns  # noqa: E402
 from common.compare import diff_runs  # noqa: E402

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import sys
 
 import numpy as np
 import pyarrow as pa
@@ -18,8 +17,6 @@ import pyarrow.ipc as ipc
 import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
-if str(_ROOT) not in sys.path:
-    sys.path.insert(0, str(_ROOT))
 
 from common import config, report, sim  # noqa: E402
 from common.record import Recorder, merge_on_tick, read_table, to_arrays  # noqa: E402

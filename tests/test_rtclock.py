@@ -11,8 +11,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from common import rtclock  # noqa: E402
 from common.rtclock import PeriodicTimer, monotonic_ns, sleep_until_ns  # noqa: E402

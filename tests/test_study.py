@@ -6,13 +6,10 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 
 import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
-if str(_ROOT) not in sys.path:
-    sys.path.insert(0, str(_ROOT))
 
 from common import study  # noqa: E402
 

@@ -7,15 +7,10 @@ exact projection, against the distance).  All randomness is seeded.
 from __future__ import annotations
 
 import math
-import pathlib
-import sys
 
 import numpy as np
 import pytest
 
-_ROOT = str(pathlib.Path(__file__).resolve().parents[1])
-if _ROOT not in sys.path:
-    sys.path.insert(0, _ROOT)
 
 from common.surface import SURFACES, Circle, Ellipse, Plane, make_surface  # noqa: E402
 

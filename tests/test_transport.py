@@ -17,8 +17,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from common import transport as tp  # noqa: E402
 from common.transport import Bus, default_endpoint, zenoh_config  # noqa: E402
