@@ -95,19 +95,25 @@ class _Input:
         has arrived, then select the input of tick k.  The watchdog thread unblocks the
         wait when the peer disappears or stays silent past the peer timeout."""
         self.k_now = k
-        while self.rx.max_seen < stamp:
-            if PEERS[self.spec.link] in watch.dead:      # its producer is gone: stop waiting
-                return self.freshest(k, stamp)
-            if watch.reason:
-                raise RunError(watch.reason)
-            watch.waiting_since = monotonic_ns()
-            raw = self.sub.recv(None)
-            watch.waiting_since = 0
-            if raw is None:
-                raise RunError(watch.reason or f"input {self.spec.link} closed")
-            if raw:                                        # b"" is the watchdog's wake-up
-                self._accept(raw, monotonic_ns())
-                self.drain()
+        if self.rx.max_seen < stamp:
+            # the waiting clock starts once per awaited message: neither the watchdog's
+            # wake-ups nor messages that do not bring the awaited stamp (rejected, forged,
+            # older ticks) restart it, so silence past the peer timeout always ends the run
+            watch.begin_wait(self.spec.link, k, stamp)
+        try:
+            while self.rx.max_seen < stamp:
+                if PEERS[self.spec.link] in watch.dead:      # its producer is gone: stop waiting
+                    return self.freshest(k, stamp)
+                if watch.reason:
+                    raise RunError(watch.reason)
+                raw = self.sub.recv(None)
+                if raw is None:
+                    raise RunError(watch.reason or f"input {self.spec.link} closed")
+                if raw:                                        # b"" is the watchdog's wake-up
+                    self._accept(raw, monotonic_ns())
+                    self.drain()
+        finally:
+            watch.end_wait()
         return self._select(k, stamp)
 
     def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
@@ -142,9 +148,18 @@ class _Watchdog(threading.Thread):
         super().__init__(daemon=True, name="teleop-watchdog")
         self.r, self.timeout_ns = runner, int(timeout_s * 1e9)
         self.waiting_since = 0
+        self.waiting_for = None       # (link, tick, stamp) of the blocked lock-step wait
         self.reason = ""
         self.dead: frozenset = frozenset()
         self.stop = threading.Event()
+
+    def begin_wait(self, link: str, k: int, stamp: int):
+        self.waiting_for = (link, k, stamp)
+        self.waiting_since = monotonic_ns()
+
+    def end_wait(self):
+        self.waiting_since = 0
+        self.waiting_for = None
 
     def _wake(self):
         for inp in self.r.inputs.values():
@@ -170,9 +185,11 @@ class _Watchdog(threading.Thread):
                 self.dead = gone
                 self._wake()
             if self.timeout_ns and w and not self.reason and now - w > self.timeout_ns:
-                self.reason = (f"no message from the peers within the peer timeout "
+                link, k, stamp = self.waiting_for or ("?", -1, -1)
+                self.reason = (f"peer {PEERS.get(link, '?')} silent: no {link} message stamped "
+                               f"{stamp} (needed by tick {k}) within the peer timeout "
                                f"({self.timeout_ns / 1e9:g} s); last ticks seen: "
-                               + ", ".join(f"{l}={i.last_stamp}" for l, i in r.inputs.items()))
+                               + ", ".join(f"{l}={i.rx.max_seen}" for l, i in r.inputs.items()))
                 self._wake()
 
 

@@ -453,6 +453,34 @@ def test_killed_slave_ends_the_run_with_an_error_naming_it(procs, tmp_path):
     assert len(a["tick"]) == min(_rows(run / f"record_{n}.arrows") for n in NAMES)
 
 
+def test_frozen_slave_ends_a_lockstep_run_at_the_peer_timeout(procs, tmp_path):
+    """A SIGSTOPped slave keeps its Zenoh session (lease 10 s) but sends nothing: its peers
+    must give up after --peer-timeout with an error naming it, not wait for the lease or
+    forever (the waiting clock used to restart at every 50 ms watchdog wake-up)."""
+    run = tmp_path / "mp"
+    ps = procs.start_all(PAPER, _run_id("frz"), run, ticks=100_000, peer_timeout=2.0)
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while _rows(run / "record_plant.arrows") < 300:
+        for n, p in ps.items():
+            assert p.poll() is None, f"{n} exited {p.returncode} early:\n{_stderr(p)}"
+        assert time.monotonic() < deadline, "the run did not start"
+        time.sleep(0.1)
+    os.kill(ps["slave"].pid, signal.SIGSTOP)
+    try:
+        for n in ("plant", "master"):
+            try:
+                rc = ps[n].wait(RUN_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"{n} still waiting for the frozen slave:\n{_stderr(ps[n])}")
+            meta = json.loads((run / f"meta_{n}.json").read_text())
+            assert rc == 3, (n, rc, _stderr(ps[n]))
+            # the timeout fired (not Zenoh's lease: "gone (Zenoh session closed)")
+            assert "peer slave silent" in meta["error"] and "peer timeout (2 s)" in meta["error"], meta["error"]
+            assert "last ticks seen" in meta["error"]
+    finally:
+        os.kill(ps["slave"].pid, signal.SIGCONT)
+
+
 # --------------------------------------------------------------------------- a process started later
 
 def test_process_started_later_joins_the_run(procs, tmp_path, tmp_path_factory):
