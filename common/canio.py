@@ -11,7 +11,7 @@ it unchanged.
 Frames (``common/joint_io.dbc``; see docs/can.md)
 -------------------------------------------------
 * ``Status_Jn``  0x180 + node (drive -> controller): ``Position`` int32 = encoder counts,
-  scale 2 pi / counts_per_rev [rad]; ``Tick`` u16; ``Counter`` u8; ``Reserved`` u8.
+  scale 2 pi / counts_per_rev [rad]; ``Tick`` u16; ``Counter`` u8; ``DriveState`` u8 (0 operational, 1 safe state: the plant_safe flag of the joint state).
 * ``Command_Jn`` 0x200 + node (controller -> drive): ``Torque`` int32, scale = torque LSB
   [Nm]; ``Tick`` u16; ``Counter`` u8; ``Reserved`` u8.
 * ``Heartbeat_*`` 0x700 + node: presence during start-up only (``State``, ``RunTag``).
@@ -279,14 +279,22 @@ class JointIo:
         return tuple(out)
 
     def quantise_state(self, q) -> tuple[float, ...]:
-        return self.quantise("status", q)
+        """Positions as decoded; a value after the positions (the joint-state message's
+        ``plant_safe`` flag, carried as the Status frames' DriveState) passes unchanged."""
+        n = self.n_joints
+        return self.quantise("status", q[:n]) + tuple(float(v) for v in q[n:])
 
     def quantise_command(self, tau) -> tuple[float, ...]:
         return self.quantise("command", tau)
 
     # ------------------------------------------------------------------ frames
-    def encode(self, kind: str, joint: int, value: float, tick: int, counter: int) -> tuple[bytes, bool]:
-        """-> (8 data bytes, saturated?).  ``value`` is clamped to the DBC range first."""
+    def _last_byte(self, kind: str) -> str:
+        return "DriveState" if kind == "status" else "Reserved"
+
+    def encode(self, kind: str, joint: int, value: float, tick: int, counter: int,
+               state: int = 0) -> tuple[bytes, bool]:
+        """-> (8 data bytes, saturated?).  ``value`` is clamped to the DBC range first;
+        ``state`` is the Status frames' DriveState (0 operational, 1 safe state)."""
         k = self.kind(kind)
         s = k.signals[joint]
         v = float(value)
@@ -294,7 +302,8 @@ class JointIo:
         if sat:
             v = min(max(v, s.minimum), s.maximum)
         data = k.msgs[joint].encode({k.signal_name: v, "Tick": tick & 0xFFFF,
-                                     "Counter": counter & 0xFF, "Reserved": 0},
+                                     "Counter": counter & 0xFF,
+                                     self._last_byte(kind): state if kind == "status" else 0},
                                     scaling=True, strict=False)
         return data, sat
 
@@ -302,7 +311,7 @@ class JointIo:
         """A frame with a raw (unscaled, unchecked) value: for tests of the receiver."""
         k = self.kind(kind)
         return k.msgs[joint].encode({k.signal_name: int(raw), "Tick": tick & 0xFFFF,
-                                     "Counter": counter & 0xFF, "Reserved": 0},
+                                     "Counter": counter & 0xFF, self._last_byte(kind): 0},
                                     scaling=False, strict=False)
 
     def decode(self, frame_id: int, data) -> tuple[str, int, float, int, int]:
@@ -317,6 +326,13 @@ class JointIo:
             raise FrameError("length", f"{m.name}: {len(data)} bytes, expected {m.length}")
         d = m.decode(bytes(data), decode_choices=False, scaling=True)
         return kind.name, j, d[kind.signal_name], d["Tick"], d["Counter"]
+
+    def decode_state(self, frame_id: int, data) -> int:
+        """DriveState of a Status frame (0 for other frames)."""
+        ent = self._rx_index.get(frame_id)
+        if ent is None or ent[0] is not self.status:
+            return 0
+        return int(ent[2].decode(bytes(data), decode_choices=False, scaling=False)["DriveState"])
 
     def in_range(self, kind: str, joint: int, value: float) -> bool:
         s = self.kind(kind).signals[joint]
@@ -727,12 +743,17 @@ class CanJointBus:
         if self.closed:
             raise ValueError("CAN joint I/O is closed")
         io = self.io
-        if len(values) != io.n_joints:
-            raise ValueError(f"{len(values)} values for {io.n_joints} joints")
+        n = io.n_joints
+        state = 0
+        if kind == "status" and len(values) == n + 1:     # joint state + plant_safe flag
+            state = 1 if values[n] > 0.5 else 0
+            values = values[:n]
+        if len(values) != n:
+            raise ValueError(f"{len(values)} values for {n} joints")
         ts = send_ns / 1e9
         ids = io.kind(kind).ids
         for j, v in enumerate(values):
-            data, sat = io.encode(kind, j, v, tick, self._tx_ctr[j])
+            data, sat = io.encode(kind, j, v, tick, self._tx_ctr[j], state)
             self._tx_ctr[j] = (self._tx_ctr[j] + 1) & 0xFF
             if sat:
                 self.counts["saturated"] += 1
@@ -869,6 +890,8 @@ class CanJointBus:
             c["duplicate"] += 1
             return
         ent["v"][j] = value
+        if kind == "status" and self.io.decode_state(fid, data):
+            ent["safe"] = 1.0
         ent["ts"] = min(ent["ts"], t_ns)
         if wire_end > ent["ready"]:
             ent["ready"] = wire_end
@@ -882,6 +905,8 @@ class CanJointBus:
             del self._pending[t]
         self._last_delivered = tick
         vals = tuple(ent["v"][j] for j in range(self.io.n_joints))
+        if self._rx_kind == "status":                 # the joint state's plant_safe flag
+            vals += (ent.get("safe", 0.0),)
         raw = self._rx_codec.encode(tick, self._seq, ent["ts"], vals)
         self._seq += 1
         self.counts["delivered"] += 1
@@ -1139,7 +1164,7 @@ def _rtt_main(args) -> int:
         cmd = schema.Codec(schema.JOINT_COMMAND, run_id)
         for k in range(args.ticks + args.warmup):
             t0 = monotonic_ns()
-            pub(st.encode(k, k, t0, (0.1 + 1e-4 * k, -0.2)))
+            pub(st.encode(k, k, t0, (0.1 + 1e-4 * k, -0.2, 0.0)))
             raw = sub.recv(5.0)
             t1 = monotonic_ns()
             if raw is None:

@@ -109,8 +109,8 @@ def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 3000
 
 def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
     c = schema.Codec(schema.JOINT_STATE, run_id)
-    good = c.encode(k, 0, monotonic_ns(), (1.0, -1.0))
-    other = schema.Codec(schema.JOINT_STATE, run_id + "-other").encode(k, 0, 0, (1.0, -1.0))
+    good = c.encode(k, 0, monotonic_ns(), (1.0, -1.0, 0.0))
+    other = schema.Codec(schema.JOINT_STATE, run_id + "-other").encode(k, 0, 0, (1.0, -1.0, 0.0))
     hdr = struct.calcsize(schema._HEADER)
     nan = bytearray(good)
     struct.pack_into("<d", nan, hdr, float("nan"))
@@ -124,8 +124,8 @@ def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
     struct.pack_into("<B", typ, 2, schema.JOINT_COMMAND.code)
     return [("size", good[:-3]), ("size", good + b"\0"), ("version", bytes(ver)), ("type", bytes(typ)),
             ("run_id", other), ("non_finite", bytes(nan)), ("non_finite", bytes(inf)),
-            ("range", bytes(big)), ("stale", c.encode(0, 0, 0, (1.0, -1.0))),
-            ("future", c.encode(k + 100000, 0, 0, (1.0, -1.0)))]
+            ("range", bytes(big)), ("stale", c.encode(0, 0, 0, (1.0, -1.0, 0.0))),
+            ("future", c.encode(k + 100000, 0, 0, (1.0, -1.0, 0.0)))]
 
 
 def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:

@@ -130,7 +130,8 @@ class PlantNode(Node):
                 tau = (max(-m0, min(m0, t0)), max(-m1, min(m1, t1)))
             self.state, truth = self.p.step(self.state, tau)
             row = (k - 1, (k - 1) * self.dt) + truth + tau + (1.0 if self.safe else 0.0, float(age))
-        out = {"joint_state": self.p.measure(self.state)} if k < self.N else {}
+        out = ({"joint_state": self.p.measure(self.state) + (1.0 if self.safe else 0.0,)}
+               if k < self.N else {})
         return self.guard(k, out), row
 
     def columns(self):
@@ -148,7 +149,7 @@ class SlaveNode(Node):
         self.state = s.initial_states()[1]
         q_i, mc_i, tau_i, fb_i = s.initial_messages()
         L = s.sc.links
-        self.inputs = (InputSpec("joint_state", L.plant_to_slave, tuple(q_i), 0),
+        self.inputs = (InputSpec("joint_state", L.plant_to_slave, tuple(q_i) + (0.0,), 0),
                        InputSpec("master_command", L.master_to_slave, _mc_values(mc_i), 0))
         self.first, self.last = 0, s.sc.run.ticks - 1
         self.dt = s.sc.run.period_s
@@ -160,6 +161,8 @@ class SlaveNode(Node):
 
     hold = None           # (x, y, lambda_sd, tick) while the master is silent
     stopped = ""          # protective stop reason (latched until rearm)
+    frozen_since = -1     # tick the controller froze at (anti-windup), -1 while running
+    _last = None          # (feedback values, diagnostics row) of the last computed tick
 
     def rearm(self):
         self.stopped = ""
@@ -170,9 +173,24 @@ class SlaveNode(Node):
         mc = self._MC((m[0], m[1]), (m[2], m[3]), m[4])
         q = inputs["joint_state"]
         age_m, age_q = ages["master_command"], ages["joint_state"]
+        no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
+        braked = q[2] > 0.5
+        # anti-windup: while the plant reports its brake, the joint state is stale or the
+        # protective stop is latched, nothing the controller computes can act on the arm:
+        # observer, estimator and integrators are held in their last state (no step), the
+        # last feedback is repeated and no torque is commanded.  It resumes only when the
+        # state is fresh again and the plant is not braked (the brake is latched).
+        if (braked or no_state or self.stopped) and self._last is not None:
+            if self.frozen_since < 0:
+                self.frozen_since = k
+            fbv, diag = self._last
+            status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
+                      1.0 if self.stopped else 0.0, float(age_q), float(age_m), 1.0)
+            return {"slave_feedback": fbv}, (k, k * self.dt) + diag + status
+        self.frozen_since = -1
         if sf.slave_master_timeout_ticks and age_m >= sf.slave_master_timeout_ticks:
             if self.hold is None:             # hold the slave's pose, ramp the force to zero
-                self.hold = (self.c.arm.fk(q), mc.lambda_sd, k)
+                self.hold = (self.c.arm.fk(q[:2]), mc.lambda_sd, k)
             x_h, f0, k0 = self.hold
             r = max(0.0, 1.0 - (k - k0) * self.dt / sf.slave_force_ramp_s)
             mc = self._MC(x_h, (0.0, 0.0), f0 * r)
@@ -190,17 +208,21 @@ class SlaveNode(Node):
         t0, t1 = tau
         if not (-m0 <= t0 <= m0 and -m1 <= t1 <= m1):
             tau = (max(-m0, min(m0, t0)), max(-m1, min(m1, t1)))
-        outs = {"slave_feedback": _fb_values(fb)}
-        no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
+        fbv = _fb_values(fb)
+        outs = {"slave_feedback": fbv}
         if not (no_state or self.stopped):    # no joint state / protective stop: stop commanding;
             outs["joint_command"] = tau       # the drives' watchdog brakes on their own speed
+        outs = self.guard(k, outs)
+        if "slave_feedback" in outs:
+            self._last = (fbv, diag)
         status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
-                  1.0 if self.stopped else 0.0, float(age_q), float(age_m))
-        return self.guard(k, outs), (k, k * self.dt) + diag + status
+                  1.0 if self.stopped else 0.0, float(age_q), float(age_m), 0.0)
+        return outs, (k, k * self.dt) + diag + status
 
     def columns(self):
         return self.c.diag_columns() + ["slave_hold", "slave_no_state", "slave_protective_stop",
-                                        "age_joint_state_ticks", "age_master_command_ticks"]
+                                        "age_joint_state_ticks", "age_master_command_ticks",
+                                        "slave_frozen"]
 
 
 class MasterNode(Node):

@@ -19,7 +19,7 @@ import math
 import struct
 from typing import NamedTuple
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 _HEADER = "<HBBQqIq"
 HEADER_SIZE = struct.calcsize(_HEADER)
 
@@ -52,7 +52,9 @@ def _mt(code, name, spec):
 
 
 # Physical ranges are generous: they catch garbage and unit errors, not control limits.
-JOINT_STATE = _mt(1, "joint_state", [("q_rad_0", 1e3), ("q_rad_1", 1e3)])
+# plant_safe: 1.0 while the plant is in its latched safe state (brake), else 0.0 - what a
+# robot reports as its mode next to the encoders (the slave freezes on it: anti-windup)
+JOINT_STATE = _mt(1, "joint_state", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("plant_safe", 1.0)])
 JOINT_COMMAND = _mt(2, "joint_command", [("tau_nm_0", 1e5), ("tau_nm_1", 1e5)])
 MASTER_COMMAND = _mt(3, "master_command", [("x_m_m_0", 100.0), ("x_m_m_1", 100.0),
                                            ("xd_m_m_s_0", 1e3), ("xd_m_m_s_1", 1e3),

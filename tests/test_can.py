@@ -136,7 +136,7 @@ def test_counter_and_tick_wrap_through_the_bus():
         cs = schema.Codec(schema.JOINT_STATE, "r1")
         ticks = range(65536 - 150, 65536 + 200)          # 350 frames per id: counter wraps too
         for k in ticks:
-            pub(cs.encode(k, 0, monotonic_ns(), (0.001 * (k % 100), -1.0)))
+            pub(cs.encode(k, 0, monotonic_ns(), (0.001 * (k % 100), -1.0, 0.0)))
         got = [cs.decode(r).tick for r in sub.drain()]
         assert got == list(ticks)
         assert s.counts["counter"] == 0 and s.counts["delivered"] == len(ticks)
@@ -157,7 +157,7 @@ def test_schema_message_through_virtual_bus_is_the_quantised_original(pair):
     cs, cc = schema.Codec(schema.JOINT_STATE, "r1"), schema.Codec(schema.JOINT_COMMAND, "r1")
     rng = random.Random(3)
     for k in range(200):
-        q = (rng.uniform(-3, 3), rng.uniform(-3, 3))
+        q = (rng.uniform(-3, 3), rng.uniform(-3, 3), float(k % 2))    # + plant_safe (DriveState)
         tau = (rng.uniform(-120, 120), rng.uniform(-30, 30))    # some beyond +-100: saturated
         t_send = monotonic_ns()
         ps(cs.encode(k, 1000 + k, t_send, q))
@@ -165,7 +165,8 @@ def test_schema_message_through_virtual_bus_is_the_quantised_original(pair):
         assert d.tick == k and d.send_ns == t_send
         assert d.values == io.quantise_state(q)
         lsb = io.status.signals[0].scale
-        assert all(v == round(x / lsb) * lsb for v, x in zip(d.values, q))
+        assert all(v == round(x / lsb) * lsb for v, x in zip(d.values[:2], q[:2]))
+        assert d.values[2] == q[2]
         sc(cc.encode(k, k, t_send + 1, tau))
         e = cc.decode(psub.recv(5.0))
         assert e.tick == k and e.send_ns == t_send + 1
@@ -217,7 +218,7 @@ def test_each_rejection_reason_is_counted_and_not_applied(pair):
         good(2, 0, 6, q=1.0)
         good(2, 1, 2, q=1.0)
         got = delivered()
-        assert [d.tick for d in got] == [2] and got[0].values == io.quantise_state((1.0, 1.0))
+        assert [d.tick for d in got] == [2] and got[0].values == io.quantise_state((1.0, 1.0, 0.0))
         assert c["incomplete"] == 1                                   # tick 1 never completed
         # out of range: a raw value beyond the DBC maximum
         big = int(io.status.signals[0].maximum / io.status.signals[0].scale) + 10
@@ -255,7 +256,7 @@ def test_latest_mode_depth_timeout_wake_and_close(pair):
     assert sub.depth == 1 and sub.try_recv() is None
     assert sub.recv(0.01) is None                                      # timeout
     for k in range(5):
-        pub(cs.encode(k, k, monotonic_ns(), (0.1 * k, 0.0)))
+        pub(cs.encode(k, k, monotonic_ns(), (0.1 * k, 0.0, 0.0)))
     assert cs.decode(sub.recv(1.0)).tick == 4
     assert s.counts["overflow"] == 4
     # wake from another thread returns b"" (the runtime's watchdog wake-up)
@@ -386,7 +387,7 @@ def test_emulated_frame_time_delays_delivery_by_the_wire_time():
         pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE)
         cs = schema.Codec(schema.JOINT_STATE, "r1")
         t = monotonic_ns() + 10_000_000_000             # a send time in the future: not yet ready
-        pub(cs.encode(0, 0, t, (0.3, 0.4)))
+        pub(cs.encode(0, 0, t, (0.3, 0.4, 0.0)))
         assert sub.try_recv() is None                   # frames arrived, the wire is still busy
         ready, tick, _ = sub._q[0]
         bits = [canio.frame_bits(fid, p.io.encode("status", j, v, 0, 0)[0])
@@ -446,7 +447,7 @@ def test_remote_server_subprocess_two_client_processes():
         assert pub.matching
         cs, cc = schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run)
         for k in range(n):
-            q = (0.25 + 0.001 * k, -1.5)
+            q = (0.25 + 0.001 * k, -1.5, 0.0)
             t_send = monotonic_ns()
             pub(cs.encode(k, k, t_send, q))
             d = cc.decode(sub.recv(10.0))
@@ -476,9 +477,9 @@ def test_remote_server_thread_two_client_objects():
         assert _match(p, s)
         pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE)
         cs = schema.Codec(schema.JOINT_STATE, "rt2")
-        pub(cs.encode(0, 0, monotonic_ns(), (0.123456, -0.654321)))
+        pub(cs.encode(0, 0, monotonic_ns(), (0.123456, -0.654321, 0.0)))
         d = cs.decode(sub.recv(10.0))
-        assert d.tick == 0 and d.values == p.io.quantise_state((0.123456, -0.654321))
+        assert d.tick == 0 and d.values == p.io.quantise_state((0.123456, -0.654321, 0.0))
     finally:
         for b in (p, s):
             if b is not None:
@@ -503,7 +504,7 @@ def test_socketcan_vcan0_round_trip():
         pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
         cs = schema.Codec(schema.JOINT_STATE, run)
         for k in range(50):
-            q = (0.01 * k, -0.02 * k)
+            q = (0.01 * k, -0.02 * k, float(k % 2))
             pub(cs.encode(k, k, monotonic_ns(), q))
             d = cs.decode(sub.recv(5.0))
             assert d.tick == k and d.values == p.io.quantise_state(q)

@@ -103,4 +103,5 @@ def test_diverging_slave_stops_commanding_and_the_plant_brakes(tmp_path):
     assert np.all(a["tau_applied_nm_0"][1:20] == a["tau_applied_nm_0"][0])   # held, then braked
     assert abs(a["qd_s_rad_s_0"][-1]) < 1e-6 and abs(a["qd_s_rad_s_1"][-1]) < 1e-6
     assert np.all(np.isfinite(a["q_s_rad_0"]))
-    assert "slave" in info["faults"] and "non-finite" in info["faults"]["slave"]
+    # frozen from tick 2 (anti-windup, tests/test_antiwindup.py): no non-finite value, no fault
+    assert not info.get("faults") and np.all(np.isfinite(a["lambda_hat_n"]))

@@ -334,11 +334,11 @@ def test_schema_control_messages():
     assert reason(b"") == "size"
     assert reason(b"[1, 2]") == "version"
     assert reason(b"42") == "version"
-    assert reason(json.dumps({"v": 2, "kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
+    assert reason(json.dumps({"v": schema.SCHEMA_VERSION + 1, "kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
     assert reason(json.dumps({"kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
-    assert reason(json.dumps({"v": 1, "from": "p", "run": RUN}).encode()) == "type"
-    assert reason(json.dumps({"v": 1, "kind": 3, "from": "p", "run": RUN}).encode()) == "type"
-    assert reason(json.dumps({"v": 1, "kind": "hello", "run": RUN}).encode()) == "type"
+    assert reason(json.dumps({"v": schema.SCHEMA_VERSION, "from": "p", "run": RUN}).encode()) == "type"
+    assert reason(json.dumps({"v": schema.SCHEMA_VERSION, "kind": 3, "from": "p", "run": RUN}).encode()) == "type"
+    assert reason(json.dumps({"v": schema.SCHEMA_VERSION, "kind": "hello", "run": RUN}).encode()) == "type"
 
 
 def _decode_any(f, *a):

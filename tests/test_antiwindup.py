@@ -1,0 +1,66 @@
+"""Anti-windup: once the plant reports its brake (``plant_safe`` in the joint state), the
+slave freezes observer, estimator and integrators instead of integrating against an arm that
+no longer obeys it, so a braked run stays finite and ends in a defined state."""
+from pathlib import Path
+
+import numpy as np
+
+from common import config, faults, sim
+from common.nodes import SlaveNode
+from common.record import read_table, to_arrays
+from common.system import build
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+def test_slave_freezes_when_the_plant_brakes_and_stays_finite_for_5_s(tmp_path):
+    sc = config.load(PAPER)
+    # joint commands lost from tick 1000 for 200 ticks: the plant brakes at row 1019 (tick
+    # 1020), latched; its joint state stamped 1020 carries plant_safe = 1
+    faults.watchdog_fault(sc, "slave_to_plant", "plant_safe_state", "plant_command_timeout_ticks",
+                          tmp_path, start=1000, length=200, ticks=6100)
+    a = to_arrays(read_table(tmp_path / "watchdog-slave_to_plant" / "record.arrows")[0])
+    frozen = a["slave_frozen"] > 0.5
+    first = int(np.argmax(frozen))
+    assert first == 1020 and frozen[first:].all() and not frozen[:first].any()
+    # held, not integrated: every slave signal keeps its value of the last computed tick
+    for c in ("lambda_hat_n", "qhat_rad_0", "q2hat_rad_s_1", "jhat_0", "tau_s_nm_0", "zhat1_0"):
+        assert np.all(a[c][first:] == a[c][first - 1]), c
+    # more than 5 s braked, every recorded value finite
+    assert len(a["tick"]) - first > 5000
+    for c, v in a.items():
+        assert np.all(np.isfinite(v)), c
+
+
+def test_single_tick_freeze_on_the_plant_flag_and_resume():
+    """One node, hand-driven: a joint state with plant_safe = 1 freezes the next tick (same
+    state, same feedback, no joint command); a fresh state with the flag clear resumes."""
+    s = build(config.load(PAPER))
+    n = SlaveNode(s)
+    q0, mc0, _, _ = s.initial_messages()
+    mc = tuple(mc0.x_m) + tuple(mc0.xd_m) + (mc0.lambda_sd,)
+    ok = {"joint_state": 0, "master_command": 0}
+    outs, _ = n.tick(0, {"joint_state": tuple(q0) + (0.0,), "master_command": mc}, ok)
+    assert "joint_command" in outs
+    st = n.state
+    outs1, row1 = n.tick(1, {"joint_state": tuple(q0) + (1.0,), "master_command": mc}, ok)
+    assert "joint_command" not in outs1 and outs1["slave_feedback"] == outs["slave_feedback"]
+    assert n.state is st and row1[-1] == 1.0 and n.frozen_since == 1
+    outs2, row2 = n.tick(2, {"joint_state": tuple(q0) + (0.0,), "master_command": mc}, ok)
+    assert "joint_command" in outs2 and n.state is not st and row2[-1] == 0.0
+
+
+def test_diverging_slave_freezes_after_its_protective_stop(tmp_path):
+    """Absurd gains: the speed estimate trips the protective stop at tick 1; from tick 2 the
+    slave is frozen, so it never computes a non-finite value (before: it went on integrating
+    and its feedback turned non-finite, a fault)."""
+    text = PAPER.read_text().replace("K_ps = [2000.0, 2000.0]", "K_ps = [2.0e7, 2.0e7]")
+    p = tmp_path / "unstable.toml"
+    p.write_text(text)
+    info = sim.run_reference(config.load(p), tmp_path / "run", progress=False, ticks=3000)
+    a = to_arrays(read_table(tmp_path / "run" / "record.arrows")[0])
+    assert int(np.argmax(a["slave_frozen"] > 0.5)) == 2 and np.all(a["slave_frozen"][2:] == 1.0)
+    assert not info.get("faults")
+    for c, v in a.items():
+        assert np.all(np.isfinite(v)), c
