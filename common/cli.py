@@ -9,6 +9,33 @@ from pathlib import Path
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 
 
+def positive_int(text: str) -> int:
+    """argparse type of ``--ticks``: an integer >= 1 (argparse names the option)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (>= 1), got {text!r}")
+    return v
+
+
+def _atol(text: str) -> float:
+    from .compare import check_atol
+    try:
+        return check_atol(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _window(text: str):
+    from .compare import parse_window
+    try:
+        return parse_window(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _scenario(path):
     from . import config
     return config.load(path)
@@ -18,7 +45,7 @@ def cmd_sim(args) -> int:
     from . import report, sim
     sc = _scenario(args.scenario)
     out = Path(args.out or f"runs/{sc.run.name}-reference")
-    info = sim.run_reference(sc, out, progress=not args.quiet, joint_io=args.joint_io)
+    info = sim.run_reference(sc, out, progress=not args.quiet, ticks=args.ticks, joint_io=args.joint_io)
     m = report.report(out, figs=not args.no_figures)
     if not args.no_figures:
         from .viz import export_reference
@@ -41,6 +68,8 @@ def _print_metrics(m):
         print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
     print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
                                              for k, v in m["grad_angle_err_deg"].items()})
+    if m.get("metrics_note"):
+        print(f"  NOTE: {m['metrics_note']}")
     if m.get("partial"):
         print(f"  PARTIAL RUN: {m.get('partial_reason')}")
 
@@ -55,7 +84,7 @@ def cmd_report(args) -> int:
 
 def cmd_compare(args) -> int:
     from .compare import compare_runs
-    return compare_runs(args.run_a, args.run_b, args.atol)
+    return compare_runs(args.run_a, args.run_b, args.atol, args.window)
 
 
 def cmd_bench(args) -> int:
@@ -75,6 +104,7 @@ def main(argv=None) -> int:
     s.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     s.add_argument("--out", help="run directory (default runs/<name>-reference)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--ticks", type=positive_int, help="shorten the run to this many ticks")
     s.add_argument("--no-figures", action="store_true")
     s.add_argument("--joint-io", choices=["zenoh", "can", "virtual"], default="zenoh",
                    help="can: quantise the joint I/O as the CAN frames do (the reference of a CAN "
@@ -84,10 +114,19 @@ def main(argv=None) -> int:
     r.add_argument("run_dir")
     r.add_argument("--no-figures", action="store_true")
     r.set_defaults(fn=cmd_report)
-    c = sub.add_parser("compare", help="largest difference per signal between two runs")
+    c = sub.add_parser("compare", help="are two runs identical? (ticks, columns, period, values)",
+                       description="Identical only with the same ticks, columns and period and every "
+                       "value within atol (NaN == NaN); the first line says why not, then the "
+                       "signals, worst first.",
+                       epilog="exit status: 0 identical (within atol), 1 different, "
+                       "2 bad usage or a run that cannot be read")
     c.add_argument("run_a")
     c.add_argument("run_b")
-    c.add_argument("--atol", type=float, default=0.0)
+    c.add_argument("--atol", type=_atol, default=0.0,
+                   help="absolute tolerance per value, non-negative (default 0: bit for bit)")
+    c.add_argument("--window", type=_window, metavar="START:END",
+                   help="compare only ticks START <= tick < END (either side optional: defaults to "
+                        "the common first / last tick); both runs must have every tick in it")
     c.set_defaults(fn=cmd_compare)
     st = sub.add_parser("start", help="start plant, slave and master (what scripts/start_all.sh runs)")
     st.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
@@ -98,7 +137,7 @@ def main(argv=None) -> int:
                     help="do not start this process (start it by hand, e.g. in a debugger)")
     st.add_argument("--viewer", action="store_true", help="show the rerun viewer live")
     st.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock")
-    st.add_argument("--ticks", type=int, help="shorten the run to this many ticks")
+    st.add_argument("--ticks", type=positive_int, help="shorten the run to this many ticks")
     st.add_argument("--peer-timeout", type=float, default=30.0)
     st.add_argument("--join-timeout", type=float, default=60.0)
     st.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",

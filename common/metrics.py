@@ -3,7 +3,7 @@
 Errors are taken over t >= ``settle_s`` (1 s) unless stated: position |x_s - x_m|, force
 |lambda_s - lambda_sd|, force estimate |lambda_hat - lambda_s|, transparency
 |lambda_v - lambda_s|; the gradient error is the angle between the estimated and the true
-unit normal at the slave tip.
+unit normal at the slave tip.  The contact metrics use the same window (``compute``).
 """
 from __future__ import annotations
 
@@ -28,6 +28,21 @@ def grad_angle_deg(a) -> np.ndarray:
 
 
 def compute(a: dict, period_s: float, settle_s: float = 1.0) -> dict:
+    """The metrics of a record (module docstring).
+
+    The contact metrics are taken over the same window as the errors, t >= ``settle_s``:
+    ``constraint_violation_max_mm`` (max |phi| over the in-contact ticks),
+    ``contact_force_min_n`` (min lambda_s over the in-contact ticks) and
+    ``contact_lost_ticks`` (ticks with the tip off the surface).  So the minimum force and
+    the lost count describe the same ticks, and neither depends on tick 0, which differs
+    between the reference (the slave's first torque is applied) and a real-time run (the
+    plant may start before the first command arrives: zero torque, lambda_s = -0 with the
+    tip on the surface).  ``contact_lost_ticks_total`` counts the ticks off the surface over
+    the whole run, the transient included.
+
+    A run with no tick at t >= ``settle_s`` has ``None`` for every error and contact
+    metric (0 lost ticks) and a ``metrics_note`` saying why.
+    """
     t = a["t_s"]
     m = t >= settle_s - 1e-12
     pos = np.hypot(a["x_s_m_0"] - a["x_m_m_0"], a["x_s_m_1"] - a["x_m_m_1"]) * 1e3
@@ -36,6 +51,7 @@ def compute(a: dict, period_s: float, settle_s: float = 1.0) -> dict:
     transp = np.abs(a["lambda_v_n"] - a["lambda_s_n"])
     ang = grad_angle_deg(a)
     contact = a["contact"] > 0.5
+    cw = contact & m                  # in contact, within the window
     grad = {}
     for ts in GRAD_TIMES_S:
         k = int(round(ts / period_s))
@@ -50,13 +66,19 @@ def compute(a: dict, period_s: float, settle_s: float = 1.0) -> dict:
         "transparency_err_rms_n": _rms(transp[m]),
         "grad_angle_err_deg": grad,
         "grad_angle_err_max_after_settle_deg": _max(ang[m]),
-        "constraint_violation_max_mm": _max(np.abs(a["phi_m"][contact]) * 1e3) if contact.any() else 0.0,
-        "contact_force_min_n": float(np.min(a["lambda_s_n"][contact])) if contact.any() else float("nan"),
-        "contact_lost_ticks": int(np.count_nonzero(~contact)),
+        "constraint_violation_max_mm": (_max(np.abs(a["phi_m"][cw]) * 1e3) if cw.any()
+                                        else 0.0 if m.any() else float("nan")),
+        "contact_force_min_n": float(np.min(a["lambda_s_n"][cw])) if cw.any() else float("nan"),
+        "contact_lost_ticks": int(np.count_nonzero(~contact & m)),
+        "contact_lost_ticks_total": int(np.count_nonzero(~contact)),
         "ticks": int(len(t)),
         "sim_time_s": float(len(t) * period_s),
         "settle_s": settle_s,
     }
+    if not m.any():
+        dur = len(t) * period_s
+        out["metrics_note"] = (f"run of {dur:g} s ({len(t)} ticks) is shorter than the {settle_s:g} s "
+                               f"settle time: error and contact metrics need t >= {settle_s:g} s")
     for k, v in list(out.items()):
         if isinstance(v, float) and not math.isfinite(v):
             out[k] = None

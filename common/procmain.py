@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from . import config, rtclock
-from .cli import DEFAULT_SCENARIO
+from .cli import DEFAULT_SCENARIO, positive_int
 
 
 def parse(name: str, argv=None):
@@ -46,7 +46,7 @@ def parse(name: str, argv=None):
     p.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
                    help="real-time scheduling SCHED_FIFO with this priority (root); off by default")
     p.add_argument("--cpu", default="", help="pin to these CPUs, e.g. 1 or 0,1; off by default")
-    p.add_argument("--ticks", type=int, help="override the number of ticks (shortened runs)")
+    p.add_argument("--ticks", type=positive_int, help="override the number of ticks (shortened runs)")
     p.add_argument("--viewer", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None,
                    metavar="URL", help="stream to a running rerun viewer (default URL: the local "
                    "viewer's); without it the process writes <name>.rrd after the run")
