@@ -56,10 +56,14 @@ def cmd_sim(args) -> int:
     print(f"{info['ticks']} ticks in {info['wall_time_s']:.2f} s wall "
           f"({info['realtime_factor']:.1f}x real time)")
     _print_metrics(m)
-    return 0
+    return m["exit_status"]
 
 
 def _print_metrics(m):
+    from .verdict import banner
+    lines = banner(m) if "verdict" in m else []
+    for line in lines:
+        print(line)
     keys = ["pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
             "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
             "constraint_violation_max_mm", "contact_force_min_n", "contact_lost_ticks"]
@@ -72,6 +76,8 @@ def _print_metrics(m):
         print(f"  NOTE: {m['metrics_note']}")
     if m.get("partial"):
         print(f"  PARTIAL RUN: {m.get('partial_reason')}")
+    if lines and m["verdict"] != "ok":
+        print(f"VERDICT: {m['verdict']} (see above; exit status {m['exit_status']})")
 
 
 def cmd_report(args) -> int:
@@ -79,7 +85,7 @@ def cmd_report(args) -> int:
     m = report.report(args.run_dir, figs=not args.no_figures)
     print(f"wrote {Path(args.run_dir) / 'metrics.json'}" + ("" if args.no_figures else " and figures/"))
     _print_metrics(m)
-    return 0
+    return m["exit_status"]
 
 
 def cmd_compare(args) -> int:
@@ -140,8 +146,16 @@ def main(argv=None) -> int:
     st.add_argument("--ticks", type=positive_int, help="shorten the run to this many ticks")
     st.add_argument("--peer-timeout", type=float, default=30.0)
     st.add_argument("--join-timeout", type=float, default=60.0)
+    st.add_argument("--rt", choices=["auto", "require", "off"], default="auto",
+                    help="real-time policy of the three processes: auto (default) = SCHED_FIFO "
+                         "(plant 52, slave 51, master 50) and mlockall where permitted, else one "
+                         "warning; require = fail instead; off = default scheduling (docs/realtime.md)")
+    st.add_argument("--host-stall", choices=["pause", "fail"], default="pause",
+                    help="real time: what a stall of the whole host does (all three processes late "
+                         "together): pause = emulated time pauses for it (an event, the run goes "
+                         "on); fail = the run ends with verdict host_stall (default: pause)")
     st.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
-                    help="SCHED_FIFO priority for the three processes (root); off by default")
+                    help="one SCHED_FIFO priority for all three processes instead of the defaults")
     st.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
                     help="authenticated sessions and access control (docs/security.md)")
     st.add_argument("--joint-io", choices=["zenoh", "can", "socketcan", "remote"], default="zenoh",

@@ -15,13 +15,49 @@ STYLE = {"desired": dict(color="k", ls="--", lw=1.2), "master": dict(color="tab:
          "slave": dict(color="tab:red", ls="-.", lw=1.2)}
 
 
+_EVENTS: list = []          # events of the run being drawn (make_all), marked on time axes
+_EVENT_COLOR = {"brake": "tab:red", "protective_stop": "tab:red", "freeze": "tab:purple",
+                "state_lost": "tab:orange", "hold": "tab:orange", "feedback_lost": "tab:orange",
+                "host_stall": "tab:gray", "missed_cycles": "tab:gray", "peer_gone": "k", "fault": "k"}
+
+
+def _mark_events(fig):
+    """A vertical line at each event (not their ends) on every time axis, labelled once."""
+    if not _EVENTS:
+        return
+    evs = [e for e in _EVENTS if not e["kind"].endswith("_end")][:50]
+    for ax in fig.axes:
+        if ax.get_xlabel() != "t [s]" and not any(
+                a.get_xlabel() == "t [s]" for a in ax.get_shared_x_axes().get_siblings(ax)):
+            continue
+        seen = set()
+        for e in evs:
+            k = e["kind"]
+            ax.axvline(e["t_s"], color=_EVENT_COLOR.get(k, "tab:gray"), lw=0.8, ls=":", alpha=0.9,
+                       label=(f"event: {k}" if k not in seen else None))
+            seen.add(k)
+        if ax.get_legend() is not None:
+            ax.legend(fontsize=7)
+
+
 def _save(fig, path):
+    _mark_events(fig)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def make_all(a: dict, out_dir: str | Path, surface=None, title: str = "") -> list[Path]:
+def make_all(a: dict, out_dir: str | Path, surface=None, title: str = "", events=None) -> list[Path]:
+    """The paper's figures; ``events`` (common.verdict) are marked on the time axes."""
+    global _EVENTS
+    _EVENTS = list(events or [])
+    try:
+        return _make_all(a, out_dir, surface, title)
+    finally:
+        _EVENTS = []
+
+
+def _make_all(a: dict, out_dir: str | Path, surface=None, title: str = "") -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = a["t_s"]

@@ -43,8 +43,17 @@ def parse(name: str, argv=None):
                    help="lock-step: seconds to wait for a silent peer (0: forever, for debugging)")
     p.add_argument("--join-timeout", type=float, default=60.0,
                    help="seconds to wait for the other processes to join (0: forever)")
+    p.add_argument("--rt", choices=["auto", "require", "off"], default="auto",
+                   help="real-time policy (docs/realtime.md): auto = SCHED_FIFO at the process's "
+                        "priority (plant 52, slave 51, master 50) and mlockall where permitted, "
+                        "else one warning and the default policy; require = fail at start-up "
+                        "instead; off = default policy (default: auto)")
+    p.add_argument("--host-stall", choices=["pause", "fail"], default="pause",
+                   help="real time: a stall of the whole host pauses emulated time (pause) or "
+                        "ends the run (fail); default pause (docs/realtime.md)")
     p.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
-                   help="real-time scheduling SCHED_FIFO with this priority (root); off by default")
+                   help="SCHED_FIFO at this priority instead of the process's default (implies "
+                        "--rt require unless --rt off)")
     p.add_argument("--cpu", default="", help="pin to these CPUs, e.g. 1 or 0,1; off by default")
     p.add_argument("--ticks", type=positive_int, help="override the number of ticks (shortened runs)")
     p.add_argument("--viewer", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None,
@@ -69,8 +78,17 @@ def main(name: str, argv=None) -> int:
     if name == "plant":
         (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))
     sched = {"timer_slack_1ns": rtclock.set_timer_slack_ns(1), "secure": args.secure or "off"}
-    if args.sched_fifo:
-        sched["sched_fifo"] = rtclock.set_sched_fifo(args.sched_fifo)
+    rt_mode = args.rt
+    if args.sched_fifo and rt_mode == "auto":
+        rt_mode = "require"
+    try:
+        # before the Zenoh session exists: its runtime threads inherit the policy
+        sched.update(rtclock.apply_rt(rt_mode, name, args.sched_fifo or None))
+    except rtclock.RtError as e:
+        log(f"{name}: error: {e}")
+        return 2
+    if sched.get("warning"):
+        log(f"WARNING {sched['warning']}")
     if args.cpu:
         sched["cpu_affinity"] = rtclock.set_cpu_affinity([int(c) for c in args.cpu.split(",")])
     from .nodes import NAMES, make_node
@@ -109,7 +127,7 @@ def main(name: str, argv=None) -> int:
         node = make_node(name, build(sc))
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer,
-                               link_buses=link_buses)
+                               link_buses=link_buses, host_stall=args.host_stall)
         log(f"{name}: pid {os.getpid()}, run {args.run_id}, {args.mode}, listening on {eps[name]}")
         summary = runner.run()
         t = summary["timing"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from . import config, figures, metrics
+from . import config, figures, metrics, verdict
 from .record import merge_on_tick, read_table, to_arrays
 
 
@@ -56,10 +56,30 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
     if m["partial"]:
         m["partial_reason"] = ("record file cut short" if not complete else
                                f"{m['ticks']} of {expected} ticks recorded")
+    # the verdict and the events that led to it (common.verdict)
+    metas = verdict.read_metas(d)
+    m["events"] = verdict.collect_events(d, a, period, metas)
+    stalls = [e for e in m["events"] if e["kind"] == "host_stall"]
+    stall_ms = {}
+    for e in stalls:      # one stall is seen (and paused) by every process: count it once
+        stall_ms[e.get("stall", e["tick"])] = max(stall_ms.get(e.get("stall", e["tick"]), 0.0),
+                                                   e.get("paused_ms", 0.0))
+    m["host_stalls"] = {"count": len(stall_ms), "total_ms": float(sum(stall_ms.values()))}
+    multi = m["mode"] in ("lockstep", "realtime")
+    m["verdict"], m["verdict_reasons"] = verdict.decide(
+        events=m["events"], metas=metas, mode=m["mode"], partial=m["partial"],
+        partial_reason=m.get("partial_reason", ""), faults=info.get("faults"),
+        interrupted=bool(info.get("interrupted")),
+        expected_processes=info.get("started", ()) if multi else ())
+    m["exit_status"] = verdict.EXIT[m["verdict"]]
+    # verdict first in the file: it qualifies every number after it
+    m = {"verdict": m.pop("verdict"), "verdict_reasons": m.pop("verdict_reasons"),
+         "exit_status": m.pop("exit_status"), **m}
     (d / "metrics.json").write_text(json.dumps(m, indent=1))
     if figs:
         surf = sc.surface.build() if sc is not None else None
-        figures.make_all(a, d / "figures", surf, title=f"({m['mode']})")
+        figures.make_all(a, d / "figures", surf, title=f"({m['mode']}, {m['verdict']})",
+                         events=m["events"])
         timing = {}
         for p in sorted(d.glob("timing_*.arrows")):
             timing[p.stem[len("timing_"):]] = to_arrays(read_table(p)[0])

@@ -296,3 +296,109 @@ class PeriodicTimer:
 
     def __repr__(self) -> str:
         return f"PeriodicTimer(period_ns={self.period_ns}, start_epoch_ns={self.epoch_ns})"
+
+
+# --------------------------------------------------------------------------- real-time policy
+
+#: SCHED_FIFO priority of each process under ``--rt auto|require`` (docs/realtime.md).  The
+#: plant is the physics and must integrate every tick, so it preempts the others; all three
+#: sit at the level ros2_control uses by default (50), far below the kernel's own threads.
+RT_PRIORITY = {"plant": 52, "slave": 51, "master": 50}
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_CAP_SYS_NICE = 23
+
+
+def rt_permission() -> tuple[bool, str]:
+    """Whether this process may use SCHED_FIFO, and why (never raises).
+
+    Permitted when the effective capabilities include CAP_SYS_NICE (root has it) or
+    RLIMIT_RTPRIO is above 0; otherwise the reason names what is missing."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return False, "SCHED_FIFO does not exist on this platform"
+    cap = False
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    cap = bool(int(line.split()[1], 16) >> _CAP_SYS_NICE & 1)
+    except OSError:
+        cap = os.geteuid() == 0
+    if cap:
+        return True, "CAP_SYS_NICE"
+    try:
+        import resource
+        soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    except (ImportError, AttributeError, OSError):
+        soft = 0
+    if soft and soft != 0:
+        return True, f"RLIMIT_RTPRIO {soft}"
+    return False, (f"not permitted (uid {os.geteuid()}, no CAP_SYS_NICE, RLIMIT_RTPRIO 0; "
+                   "grant it with e.g. `ulimit -r 99` via limits.conf or setcap cap_sys_nice)")
+
+
+def lock_memory() -> bool | str:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault on the tick path after set-up.
+    True, or an error string (never raises)."""
+    if _libc is None or not hasattr(_libc, "mlockall"):
+        return "error: mlockall not available"
+    try:
+        if _libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+            e = ctypes.get_errno()
+            return f"error: mlockall: {os.strerror(e)}"
+        return True
+    except Exception as exc:  # pragma: no cover - defensive
+        return f"error: {exc}"
+
+
+class RtError(RuntimeError):
+    """``--rt require`` and real-time scheduling is not available."""
+
+
+def apply_rt(mode: str, role: str, prio: int | None = None) -> dict:
+    """Apply the real-time policy of one process before its threads are created.
+
+    ``mode``: ``auto`` (SCHED_FIFO at ``RT_PRIORITY[role]`` and mlockall where permitted,
+    otherwise one clear warning and the default policy), ``require`` (as auto, but raise
+    :class:`RtError` when it cannot), ``off`` (default policy).  Threads created afterwards
+    (Zenoh's runtimes, the watchdog) inherit the policy.  Returns what was applied, for the
+    run metadata: ``{"rt": mode, "sched_fifo": prio or None, "mlockall": ..., "warning": ...}``.
+    """
+    if mode not in ("auto", "require", "off"):
+        raise ValueError(f"--rt must be auto, require or off, got {mode!r}")
+    out: dict = {"rt": mode, "sched_fifo": None, "mlockall": None, "warning": None}
+    if mode == "off":
+        return out
+    ok, why = rt_permission()
+    p = int(prio if prio is not None else RT_PRIORITY.get(role, 50))
+    if ok:
+        r = set_sched_fifo(p)
+        if isinstance(r, int):
+            out["sched_fifo"] = r
+        else:
+            ok, why = False, r
+    if ok:
+        out["mlockall"] = lock_memory()
+        if out["mlockall"] is not True and mode == "require":
+            raise RtError(f"{role}: --rt require: {out['mlockall']}")
+        return out
+    msg = f"{role}: real-time scheduling unavailable ({why}); running with the default policy: expect more jitter"
+    if mode == "require":
+        raise RtError(f"{role}: --rt require: SCHED_FIFO {why}")
+    out["warning"] = msg
+    return out
+
+
+def drop_rt() -> bool:
+    """Back to SCHED_OTHER for every thread of the process (never raises): after the loop,
+    so that a process's wrap-up work (summary, recordings) cannot starve peers still ticking."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    ok = True
+    for tid in _task_ids():
+        try:
+            if os.sched_getscheduler(tid) in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            ok = False
+    return ok

@@ -21,6 +21,7 @@ publishers are matched and sends ``hello``; the plant (leader) waits for the oth
 """
 from __future__ import annotations
 
+import gc
 import json
 import os
 import sys
@@ -34,9 +35,14 @@ from . import schema
 from .channel import ChannelModel, LinkReceiver
 from .nodes import LINKS, NAMES, PEERS, Node
 from .record import Recorder
-from .rtclock import PeriodicTimer, describe_scheduling, monotonic_ns, sleep_until_ns
+from .rtclock import PeriodicTimer, describe_scheduling, drop_rt, monotonic_ns, sleep_until_ns
 
 STATUS_EVERY_S = 0.5
+# real time: a wake-up this late is checked for a host stall (all three processes late over a
+# common interval); far below the shortest watchdog (10 ticks), above the loop's usual jitter
+HOST_STALL_MS = 3.0
+STALL_WAIT_NS = 3_000_000      # how long a late process waits for its peers' stall reports
+MAX_EVENTS = 1000
 
 
 class RunError(RuntimeError):
@@ -197,7 +203,8 @@ class ProcessRunner:
     def __init__(self, node: Node, sc, run_id: str, run_dir: Path, mode: str, bus,
                  peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
                  phase: float | None = None, log=print, sched: dict | None = None,
-                 link_buses: dict | None = None, viewer: str | None = None):
+                 link_buses: dict | None = None, viewer: str | None = None,
+                 host_stall: str = "pause", host_stall_ms: float = HOST_STALL_MS):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.node, self.sc, self.run_id, self.dir = node, sc, run_id, Path(run_dir)
@@ -212,6 +219,12 @@ class ProcessRunner:
         # object with Bus's publisher(name, congestion=...) / subscriber(name, mode=, depth=)
         self.link_buses = link_buses or {}
         self.viewer = viewer
+        if host_stall not in ("pause", "fail"):
+            raise ValueError(f"host_stall must be pause or fail, got {host_stall!r}")
+        self.host_stall, self.host_stall_ns = host_stall, int(host_stall_ms * 1e6)
+        self.events: list[dict] = []       # runtime events (host stalls, missed cycles, ...)
+        self.events_dropped = 0
+        self._stall_reports: dict[str, tuple[int, int]] = {}   # peer -> (deadline, wake) [ns]
         self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
                                    | {n for n in NAMES if n != node.name})
         self._dead: set[str] = set()
@@ -307,6 +320,69 @@ class ProcessRunner:
                 waiting_logged = time.monotonic()
             sleep_until_ns(monotonic_ns() + 2_000_000)
 
+    # ------------------------------------------------------------------ events, stalls
+    def _event(self, kind: str, k: int, **kw):
+        if len(self.events) >= MAX_EVENTS:
+            self.events_dropped += 1
+            return
+        self.events.append({"tick": k, "t_s": k * self.sc.run.period_s, "kind": kind, **kw})
+
+    def _poll_ctl(self):
+        """Keep the peers' latest stall reports (the only control event read mid-run)."""
+        for ev in self._ctl_events():
+            if ev.get("kind") == "stall" and ev["from"] in NAMES and ev["from"] != self.node.name:
+                try:
+                    self._stall_reports[ev["from"]] = (int(ev["deadline_ns"]), int(ev["wake_ns"]))
+                except (KeyError, TypeError, ValueError):
+                    pass
+
+    def _on_late_wake(self, k: int, late: int, timer: PeriodicTimer) -> int:
+        """Tick k woke ``late`` ns after its deadline.  If every process was late over a
+        common interval (reports on ``ctl/events``), the host stalled: under ``pause`` the
+        schedule moves on by the stall (the same whole number of periods in every process,
+        computed from the same three reports, so their phases stay as they were) and the
+        emulated robot never sees it; under ``fail`` the run ends.  Otherwise it was this
+        process alone (frozen, starved, SIGSTOPped): nothing shifts, the peers' watchdogs
+        see a lost link, as they must.  Returns the lateness against the schedule now."""
+        P = self.period_ns
+        deadline = timer.deadline_ns(k)
+        wake = deadline + late
+        self._ctl("stall", tick=k, deadline_ns=deadline, wake_ns=wake)
+        need = [n for n in NAMES if n != self.node.name]
+        end = monotonic_ns() + STALL_WAIT_NS
+
+        def common():
+            reps = [(deadline, wake)] + [self._stall_reports[n] for n in need if n in self._stall_reports]
+            lo, hi = max(d for d, _ in reps), min(w for _, w in reps)
+            return len(reps), lo, hi
+
+        while True:
+            self._poll_ctl()
+            n, lo, hi = common()
+            if n == len(NAMES) and hi - lo >= self.host_stall_ns // 2:
+                break
+            if monotonic_ns() >= end:
+                self._event("late_wake", k, late_ms=late / 1e6,
+                            cause=f"{self.node.name} woke {late / 1e6:.1f} ms late, alone (not a host "
+                                  f"stall): its peers' watchdogs see a lost link")
+                return late
+            sleep_until_ns(monotonic_ns() + 200_000)
+        for peer in need:                    # each report serves one stall
+            self._stall_reports.pop(peer, None)
+        stall = hi - lo
+        shift = (stall // P + 1) * P
+        self._event("host_stall", k, stall=lo, stall_ms=stall / 1e6, paused_ms=shift / 1e6,
+                    policy=self.host_stall,
+                    cause=f"host stall of {stall / 1e6:.1f} ms (all processes late): "
+                          + ("emulated time paused" if self.host_stall == "pause" else "run stopped"))
+        if self.host_stall == "fail":
+            raise RunError(f"host stall of {stall / 1e6:.1f} ms at tick {k} (all processes late; "
+                           f"--host-stall fail)")
+        timer.epoch_ns += shift
+        self._epoch += shift
+        now = monotonic_ns()
+        return max(0, now - timer.deadline_ns(k))
+
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
         node, dt = self.node, self.sc.run.period_s
@@ -318,11 +394,13 @@ class ProcessRunner:
         rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
                        {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook)
         in_links = list(self.inputs)
-        tcols = (["lateness_us", "wait_us", "compute_us"] + [f"age_ticks_{l}" for l in in_links]
+        tcols = (["lateness_us", "wait_us", "compute_us", "missed"] + [f"age_ticks_{l}" for l in in_links]
                  + [f"latency_us_{l}" for l in in_links])
         trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
                         on_flush=hook)
+        self._sched_desc = describe_scheduling()     # as ticking (the wrap-up drops it)
         epoch = self.handshake()
+        self._epoch = epoch
         realtime = self.mode == "realtime"
         seq = 0
         watch = _Watchdog(self, self.peer_timeout_s if not realtime else 0.0)
@@ -337,13 +415,23 @@ class ProcessRunner:
         if realtime:
             per = self.period_ns
             for inp in self.inputs.values():
-                inp.clock_tick = lambda: (monotonic_ns() - epoch) // per
+                inp.clock_tick = lambda: (monotonic_ns() - self._epoch) // per
         pc = time.perf_counter_ns
         status_t = time.monotonic()
         worst_late = 0
         t_start = time.perf_counter()
         error = None
         k = node.first
+        missed = 0
+        behind = False
+        stall_ns = self.host_stall_ns
+        # no garbage collection inside the loop: what set-up left is frozen (never scanned),
+        # the collector is off while ticking and runs once after (cyclic garbage of the loop,
+        # counted in the summary)
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
         try:
             if not realtime:
                 sleep_until_ns(epoch)
@@ -352,8 +440,17 @@ class ProcessRunner:
             t_start = time.perf_counter()       # the run's wall time starts at the epoch
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
+                if late >= stall_ns and k > node.first:
+                    # checked once per episode: while a process catches up after a lone
+                    # late wake-up, its next ticks are late too, and are not stalls
+                    if not behind:
+                        late = self._on_late_wake(k, late, timer)
+                        behind = late >= stall_ns
+                elif behind:
+                    behind = False
                 if node.fault and degraded_from is None:
                     degraded_from = k
+                    self._event("fault", k, cause=node.fault)
                     self.log(f"{node.name}: {node.fault}; running {grace} more ticks (peers' "
                              f"watchdogs -> safe state), then stopping")
                 if degraded_from is not None and node.fault and k - degraded_from >= grace:
@@ -361,6 +458,8 @@ class ProcessRunner:
                 if watch.dead and degraded_from is None:
                     degraded_from = k
                     self.peer_gone = {"peers": sorted(watch.dead), "tick": k, "monotonic_ns": monotonic_ns()}
+                    self._event("peer_gone", k, cause=f"peer(s) {', '.join(sorted(watch.dead))} gone "
+                                                      f"(Zenoh session closed)")
                     self.log(f"{node.name}: peer(s) {sorted(watch.dead)} gone at tick {k}; "
                              f"running {grace} more ticks on the last inputs (watchdogs -> safe state)")
                 if degraded_from is not None and k - degraded_from >= grace:
@@ -378,20 +477,37 @@ class ProcessRunner:
                 t1 = pc()
                 outs, row = node.tick(k, inputs, ages)
                 now = monotonic_ns()
-                for link, vals in outs.items():
-                    pub, codec = self.pubs[link]
-                    pub(codec.encode(k, seq, now, vals))
+                # overrun policy (real time): a tick computed after the next tick's deadline
+                # is not published - its receivers have moved past it (latest-value links),
+                # so a late process recovers by computing (every tick: the cores are
+                # discrete-time systems of period dt, the plant is physics) without a burst
+                # of stale messages.  Each such tick is a missed cycle.
+                skip = realtime and k < node.last and now >= timer.deadline_ns(k + 1)
+                if skip:
+                    missed += 1
+                    ev = self.events[-1] if self.events else None
+                    if ev and ev["kind"] == "missed_cycles" and ev["tick"] + ev["count"] == k:
+                        ev["count"] += 1
+                    else:
+                        self._event("missed_cycles", k, count=1,
+                                    cause="computed after the next deadline: not published")
+                else:
+                    for link, vals in outs.items():
+                        pub, codec = self.pubs[link]
+                        pub(codec.encode(k, seq, now, vals))
                 seq += 1
                 if row is not None:
                     rec.append(row)
                 t2 = pc()
                 comp = t2 - t1
                 worst_late = max(worst_late, late)
-                trec.append((k, k * dt, late / 1e3, (t1 - t0) / 1e3, comp / 1e3) + tuple(
+                trec.append((k, k * dt, late / 1e3, (t1 - t0) / 1e3, comp / 1e3, float(skip)) + tuple(
                     float(ages.get(l, -1)) for l in in_links) + tuple(
                     self.inputs[l].used_latency_us if l in ages else float("nan") for l in in_links))
                 if time.monotonic() - status_t > STATUS_EVERY_S:
                     status_t = time.monotonic()
+                    if realtime:
+                        self._poll_ctl()
                     el = time.perf_counter() - t_start
                     self._ctl("status", tick=k, ticks=node.last + 1, rtf=(k * dt) / el if el > 0 else 0.0,
                               worst_late_us=worst_late / 1e3)
@@ -399,14 +515,23 @@ class ProcessRunner:
             error = str(e)
         except KeyboardInterrupt:
             error = "interrupted (SIGINT/SIGTERM)"
+            self._event("interrupted", k, cause=error)
         except Exception as e:  # a bug or a non-finite state: stop cleanly, keep the records
             import traceback
             self.log(traceback.format_exc())
             error = watch.reason or f"{type(e).__name__} at tick {k}: {e}"
         finally:
+            # the loop is over: the wrap-up (records, summary, rerun export) must not run at
+            # real-time priority while the peers may still be ticking on these two cores
+            drop_rt()
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
             watch.stop.set()
             rec.close()
             trec.close()
+        self.gc_collected = gc.collect()
+        self.missed = missed
         wall = time.perf_counter() - t_start
         self.error_ns = monotonic_ns() if error else None
         summary = self._summary(k, wall, error)
@@ -441,6 +566,10 @@ class ProcessRunner:
             "compute_us": {**pct(comp, (50, 99)), "max": float(comp.max()) if len(comp) else None},
             "input_wait_us": {**pct(wait, (50, 99)), "max": float(wait.max()) if len(wait) else None},
             "overruns": int(np.count_nonzero(late + comp > period_us)) if self.mode == "realtime" else 0,
+            "missed_cycles": int(getattr(self, "missed", 0)),
+            "host_stalls": sum(1 for e in self.events if e["kind"] == "host_stall"),
+            "host_stall_ms": float(sum(e["stall_ms"] for e in self.events if e["kind"] == "host_stall")),
+            "late_wakes": sum(1 for e in self.events if e["kind"] == "late_wake"),
             "inputs": {},
         }
         for link, inp in self.inputs.items():
@@ -463,8 +592,15 @@ class ProcessRunner:
                 "last_tick": k, "ticks": self.node.last - self.node.first + 1,
                 "wall_time_s": wall, "error": error, "error_monotonic_ns": self.error_ns,
                 "peer_gone": self.peer_gone,
+                "events": self.events, "events_dropped": self.events_dropped,
+                "host_stall_policy": self.host_stall,
+                "safety": {k: v for k, v in (("protective_stop", getattr(self.node, "stopped", "")),
+                                             ("brake_since_tick", getattr(self.node, "safe_since", -1)),
+                                             ("frozen_since_tick", getattr(self.node, "frozen_since", -1)))
+                           if v not in ("", -1)},
+                "gc_collected_after_run": getattr(self, "gc_collected", None),
                 "pid": os.getpid(),
-                "scheduling": {**describe_scheduling(), **self.sched}, "timing": timing}
+                "scheduling": {**getattr(self, "_sched_desc", describe_scheduling()), **self.sched}, "timing": timing}
 
     def close(self):
         for h in [self._alive_sub, self._token] + self._wake_pubs:

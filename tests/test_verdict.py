@@ -1,0 +1,225 @@
+"""Verdict and events: exact events from hand-made records, the decision order and the
+thresholds, and real-time runs with induced faults (a lone frozen slave must brake the
+plant; the whole emulator frozen at once is a host stall that pauses emulated time).
+
+No assertion on a wall-clock figure: the timeouts only keep a broken run from hanging."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import verdict
+from common.record import read_table, to_arrays
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+# ----------------------------------------------------------------------- pure functions
+
+def test_record_events_rising_and_falling_edges_with_ages():
+    n = 10
+    a = {"tick": np.arange(n), "plant_safe_state": np.zeros(n), "age_joint_command_ticks": np.zeros(n),
+         "master_feedback_lost": np.zeros(n), "age_slave_feedback_ticks": np.zeros(n)}
+    a["plant_safe_state"][6:] = 1.0
+    a["age_joint_command_ticks"][6] = 20.0
+    a["master_feedback_lost"][2:4] = 1.0
+    a["age_slave_feedback_ticks"][2] = 100.0
+    ev = sorted(verdict.record_events(a, 0.001), key=lambda e: e["tick"])
+    assert [(e["tick"], e["process"], e["kind"]) for e in ev] == [
+        (2, "master", "feedback_lost"), (4, "master", "feedback_lost_end"), (6, "plant", "brake")]
+    assert ev[2]["cause"].startswith("no joint command for 20 ticks")
+    assert ev[2]["input_age_ticks"]["joint_command"] == 20.0
+    assert ev[0]["t_s"] == pytest.approx(0.002)
+    # a flag already set on the first row is an event on that row
+    b = {"tick": np.arange(3) + 5, "slave_hold": np.ones(3)}
+    assert [(e["tick"], e["kind"]) for e in verdict.record_events(b, 0.001)] == [(5, "hold")]
+
+
+def _meta(err=None, fresh=1.0, overruns=0, missed=0, ticks=10_000):
+    return {"error": err, "ticks": ticks,
+            "timing": {"overruns": overruns, "missed_cycles": missed,
+                       "inputs": {"x": {"fresh_input_rate": fresh}}}}
+
+
+def test_decide_order_and_thresholds():
+    ok = {p: _meta() for p in ("plant", "slave", "master")}
+    d = verdict.decide
+    assert d(events=[], metas=ok, mode="realtime", partial=False) == ("ok", [])
+    # thresholds: exactly at the limit is fine, one beyond is degraded
+    at = {**ok, "slave": _meta(fresh=verdict.FRESH_MIN, overruns=10, missed=10)}
+    assert d(events=[], metas=at, mode="realtime", partial=False)[0] == "ok"
+    for bad in (_meta(fresh=0.9899), _meta(overruns=11), _meta(missed=11)):
+        v, why = d(events=[], metas={**ok, "slave": bad}, mode="realtime", partial=False)
+        assert v == "degraded" and why and why[0].startswith("slave:")
+    # timing thresholds apply to real time only
+    assert d(events=[], metas={**ok, "slave": _meta(fresh=0.5)}, mode="lockstep", partial=False)[0] == "ok"
+    brake = [{"tick": 5, "process": "plant", "kind": "brake", "cause": "c"}]
+    ended = [{"tick": 5, "process": "plant", "kind": "hold_end", "cause": "c"}]
+    assert d(events=brake, metas={**ok, "slave": _meta(fresh=0.5)}, mode="realtime",
+             partial=False)[0] == "safety_stop"
+    assert d(events=ended, metas=ok, mode="realtime", partial=False)[0] == "ok"
+    fault = {**ok, "slave": _meta(err="peer(s) ['plant'] gone")}
+    assert d(events=brake, metas=fault, mode="realtime", partial=False)[0] == "fault"
+    # a host stall under --host-stall fail is the cause: the partial record and the peers'
+    # losses that follow from it are not reported as a fault
+    stall = {**fault, "plant": _meta(err="host stall of 14.0 ms at tick 5 (...)")}
+    assert d(events=brake, metas=stall, mode="realtime", partial=True)[0] == "host_stall"
+    assert d(events=[], metas=ok, mode="realtime", partial=True, partial_reason="x")[0] == "fault"
+    assert d(events=[], metas={"plant": _meta()}, mode="lockstep", partial=False,
+             expected_processes=("plant", "slave"))[0] == "fault"
+    intr = {**stall, "master": _meta(err="interrupted (SIGINT/SIGTERM)")}
+    assert d(events=brake, metas=intr, mode="realtime", partial=False)[0] == "interrupted"
+    assert d(events=[], metas={}, mode="reference", partial=False, faults={"slave": "non-finite"})[0] == "fault"
+    assert set(verdict.EXIT) == set(verdict.ORDER) and verdict.EXIT["ok"] == 0
+    assert len(set(verdict.EXIT.values())) == len(verdict.EXIT)
+
+
+def test_reference_run_of_a_lossy_link_is_a_safety_stop_with_its_events(tmp_path):
+    """`teleop sim` of a scenario whose joint commands are lost for 100 ticks: exit 4, the
+    brake (latched) and the slave's freeze are events at their exact ticks."""
+    text = PAPER.read_text() + ('\n[channel.slave_to_plant.loss]\nkind = "window"\n'
+                                'from_tick = 1000\nto_tick = 1100\n')
+    p = tmp_path / "lossy.toml"
+    p.write_text(text)
+    out = tmp_path / "ref"
+    r = subprocess.run([sys.executable, "-m", "common.cli", "sim", "--scenario", str(p), "--out", str(out),
+                        "--ticks", "1500", "--quiet", "--no-figures"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == verdict.EXIT["safety_stop"], r.stdout + r.stderr
+    assert "VERDICT: safety_stop" in r.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert list(m)[0] == "verdict" and m["verdict"] == "safety_stop" and m["exit_status"] == 4
+    kinds = {(e["process"], e["kind"]): e["tick"] for e in m["events"]}
+    assert kinds[("plant", "brake")] == 1019 and kinds[("slave", "freeze")] == 1020
+
+
+# ----------------------------------------------------------------------- real-time runs
+
+def _start(tmp_path, tag, ticks, *extra):
+    out = tmp_path / tag
+    cmd = [sys.executable, "-m", "common.cli", "start", "--ticks", str(ticks), "--out", str(out),
+           "--run-id", f"tmp{tag}{uuid.uuid4().hex[:8]}", "--no-figures", *extra]
+    log = open(tmp_path / f"{tag}.console", "w")
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    return p, out, log
+
+
+def _pids(out: Path, deadline: float) -> dict[str, int]:
+    """PIDs of the three processes, from their logs ("<name>: pid N, ...")."""
+    pids = {}
+    while len(pids) < 3:
+        assert time.monotonic() < deadline, "the processes did not start"
+        for n in ("plant", "slave", "master"):
+            f = out / f"{n}.log"
+            if n not in pids and f.exists():
+                for line in f.read_text().splitlines():
+                    if line.startswith(f"{n}: pid "):
+                        pids[n] = int(line.split()[2].rstrip(","))
+        time.sleep(0.05)
+    return pids
+
+
+def _wait_rows(out: Path, rows: int, deadline: float):
+    while True:
+        assert time.monotonic() < deadline, "the run did not get going"
+        try:
+            if read_table(out / "record_plant.arrows")[0].num_rows >= rows:
+                return
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+
+
+def _finish(p, log, timeout=240):
+    try:
+        rc = p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(10)
+        pytest.fail("teleop start did not finish")
+    finally:
+        log.close()
+    return rc
+
+
+def _stop_all(pids, sig):
+    for pid in pids:
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+@pytest.mark.parametrize("who", ["slave", "all"])
+def test_frozen_process_in_real_time(tmp_path, who):
+    """A 60 ms SIGSTOP.  The slave alone: a lost link, the plant's watchdog brakes (an event
+    naming the cause), non-zero exit, verdict safety_stop, finite records.  All three at
+    once (what a host stall is): emulated time pauses, no watchdog trips, a host_stall event
+    in every process."""
+    p, out, log = _start(tmp_path, f"frz{who}", 3000)
+    try:
+        deadline = time.monotonic() + 120
+        pids = _pids(out, deadline)
+        _wait_rows(out, 1200, deadline)
+        victims = [pids["slave"]] if who == "slave" else [pids[n] for n in ("plant", "slave", "master")]
+        _stop_all(victims, signal.SIGSTOP)
+        time.sleep(0.06)
+        _stop_all(victims, signal.SIGCONT)
+        rc = _finish(p, log)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    console = (tmp_path / f"frz{who}.console").read_text()
+    m = json.loads((out / "metrics.json").read_text())
+    assert rc == verdict.EXIT[m["verdict"]], console
+    events = m["events"]
+    safety = [e for e in events if e["kind"] in verdict.SAFETY_KINDS]
+    if who == "slave":
+        assert rc != 0 and m["verdict"] == "safety_stop", console
+        brake = [e for e in events if (e["process"], e["kind"]) == ("plant", "brake")]
+        assert brake and brake[0]["cause"].startswith("no joint command for 20 ticks"), events
+        # the 60 ms freeze is not taken for a host stall (a shared machine may have short
+        # real ones meanwhile: those pause, and are fine)
+        assert not any(e["kind"] == "host_stall" and e["stall_ms"] > 30 for e in events), events
+    else:
+        assert not safety, (safety, console)
+        # ours: >= 40 ms (a shared machine may add short real ones: counted apart)
+        stalls = [e for e in events if e["kind"] == "host_stall" and e["stall_ms"] >= 40]
+        assert {e["process"] for e in stalls} == {"plant", "slave", "master"}, events
+        assert len({e["stall"] for e in stalls}) == 1, stalls      # one stall, seen by all three
+        assert all(e["paused_ms"] >= e["stall_ms"] for e in stalls)
+        assert m["host_stalls"]["count"] == len({e["stall"] for e in events if e["kind"] == "host_stall"})
+        assert m["verdict"] in ("ok", "degraded"), m["verdict_reasons"]   # timing may be noisy
+    for n in ("plant", "slave", "master"):
+        a = to_arrays(read_table(out / f"record_{n}.arrows")[0])
+        for c, v in a.items():
+            assert np.all(np.isfinite(v)), (n, c)
+
+
+def test_host_stall_fail_policy_ends_the_run(tmp_path):
+    p, out, log = _start(tmp_path, "stallfail", 3000, "--host-stall", "fail")
+    try:
+        deadline = time.monotonic() + 120
+        pids = _pids(out, deadline)
+        _wait_rows(out, 1200, deadline)
+        victims = [pids[n] for n in ("plant", "slave", "master")]
+        _stop_all(victims, signal.SIGSTOP)
+        time.sleep(0.06)
+        _stop_all(victims, signal.SIGCONT)
+        rc = _finish(p, log)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["verdict"] == "host_stall" and rc == verdict.EXIT["host_stall"], m["verdict_reasons"]
+    assert any("host stall of" in r for r in m["verdict_reasons"])
