@@ -44,7 +44,8 @@ def parse(name: str, argv=None):
     p.add_argument("--join-timeout", type=float, default=60.0,
                    help="seconds to wait for the other processes to join (0: forever)")
     p.add_argument("--rt", choices=["auto", "require", "off"], default="auto",
-                   help="real-time policy (docs/realtime.md): auto = SCHED_FIFO at the process's "
+                   help="real-time policy of --mode realtime (docs/realtime.md; lock-step always runs "
+                        "with the default policy): auto = SCHED_FIFO at the process's "
                         "priority (plant 52, slave 51, master 50) and mlockall where permitted, "
                         "else one warning and the default policy; require = fail at start-up "
                         "instead; off = default policy (default: auto)")
@@ -81,6 +82,10 @@ def main(name: str, argv=None) -> int:
     rt_mode = args.rt
     if args.sched_fifo and rt_mode == "auto":
         rt_mode = "require"
+    if args.mode == "lockstep":
+        # lock-step runs as fast as the machine allows: at real-time priority its three busy
+        # processes would starve everything else (the record writers, the user's shell)
+        rt_mode = "off"
     try:
         # before the Zenoh session exists: its runtime threads inherit the policy
         sched.update(rtclock.apply_rt(rt_mode, name, args.sched_fifo or None))

@@ -402,3 +402,22 @@ def drop_rt() -> bool:
         except OSError:
             ok = False
     return ok
+
+
+_stat_fd = None
+_CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def read_steal_ns() -> int:
+    """Steal time of the whole machine since boot [ns]: time the hypervisor ran something
+    else while a vCPU of this guest wanted to run (``/proc/stat``, first line, 8th value;
+    USER_HZ resolution, 10 ms here).  0 where unavailable.  ~3 us a call."""
+    global _stat_fd
+    try:
+        if _stat_fd is None:
+            _stat_fd = os.open("/proc/stat", os.O_RDONLY)
+        b = os.pread(_stat_fd, 256, 0)
+        f = b[:b.index(b"\n")].split()
+        return int(f[8]) * (1_000_000_000 // _CLK_TCK) if len(f) > 8 else 0
+    except (OSError, ValueError):
+        return 0

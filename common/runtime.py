@@ -34,8 +34,9 @@ import numpy as np
 from . import schema
 from .channel import ChannelModel, LinkReceiver
 from .nodes import LINKS, NAMES, PEERS, Node
-from .record import Recorder
-from .rtclock import PeriodicTimer, describe_scheduling, drop_rt, monotonic_ns, sleep_until_ns
+from .ring import RingRecorder
+from .rtclock import (PeriodicTimer, describe_scheduling, drop_rt, monotonic_ns, read_steal_ns,
+                      sleep_until_ns)
 
 STATUS_EVERY_S = 0.5
 # real time: a wake-up this late is checked for a host stall (all three processes late over a
@@ -43,6 +44,8 @@ STATUS_EVERY_S = 0.5
 HOST_STALL_MS = 3.0
 STALL_WAIT_NS = 3_000_000      # how long a late process waits for its peers' stall reports
 MAX_EVENTS = 1000
+RING_ROWS_MAX = 65536
+MAX_PAUSE_TICKS = 1000         # a longer host stall is not paused: the run ends (host_stall)
 
 
 class RunError(RuntimeError):
@@ -224,7 +227,10 @@ class ProcessRunner:
         self.host_stall, self.host_stall_ns = host_stall, int(host_stall_ms * 1e6)
         self.events: list[dict] = []       # runtime events (host stalls, missed cycles, ...)
         self.events_dropped = 0
-        self._stall_reports: dict[str, tuple[int, int]] = {}   # peer -> (deadline, wake) [ns]
+        self._late_reports: dict[str, tuple] = {}   # peer -> (deadline, wake [ns], steal [ms], tick)
+        self._shifts_applied: set[int] = set()
+        self._stall_error = ""
+        self._steal_base = 0
         self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
                                    | {n for n in NAMES if n != node.name})
         self._dead: set[str] = set()
@@ -238,7 +244,10 @@ class ProcessRunner:
         self.inputs = {}
         self._wake_pubs = []
         L = self.sc.links
-        max_lead = 5 + 2 * max(L.plant_to_slave, L.slave_to_plant, L.master_to_slave, L.slave_to_master)
+        # stamps further ahead than this are rejected ("future"); a host stall of part of the
+        # machine lets the other side run ahead by up to the longest pause
+        max_lead = (5 + 2 * max(L.plant_to_slave, L.slave_to_plant, L.master_to_slave, L.slave_to_master)
+                    + (MAX_PAUSE_TICKS if self.mode == "realtime" else 0))
         for spec in n.inputs:
             key, mt, attr = LINKS[spec.link]
             sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
@@ -327,61 +336,107 @@ class ProcessRunner:
             return
         self.events.append({"tick": k, "t_s": k * self.sc.run.period_s, "kind": kind, **kw})
 
-    def _poll_ctl(self):
-        """Keep the peers' latest stall reports (the only control event read mid-run)."""
+    def _steal_sample(self):
+        """Hypervisor steal time of the whole machine (/proc/stat, USER_HZ ticks), sampled
+        every few ticks: the baseline a late wake-up is measured against."""
+        self._steal_base = read_steal_ns()
+
+    def _poll_ctl(self, k: int, timer: PeriodicTimer):
+        """Read the control events of the run (every real-time tick, ~1 us when there are
+        none): the peers' late reports (the plant decides on them) and the plant's decisions
+        (every process applies each one once)."""
         for ev in self._ctl_events():
-            if ev.get("kind") == "stall" and ev["from"] in NAMES and ev["from"] != self.node.name:
-                try:
-                    self._stall_reports[ev["from"]] = (int(ev["deadline_ns"]), int(ev["wake_ns"]))
-                except (KeyError, TypeError, ValueError):
-                    pass
+            kind, frm = ev.get("kind"), ev.get("from")
+            if frm not in NAMES or frm == self.node.name:
+                continue
+            try:
+                if kind == "late":
+                    self._late_reports[frm] = (int(ev["deadline_ns"]), int(ev["wake_ns"]),
+                                               float(ev["steal_ms"]), int(ev["tick"]))
+                elif kind == "shift" and frm == "plant":
+                    self._apply_shift(k, timer, int(ev["stall"]), int(ev["shift_ns"]),
+                                      float(ev["stall_ms"]), bool(ev["fail"]), ev.get("why", ""))
+            except (KeyError, TypeError, ValueError):
+                continue
+        if self.node.name == "plant" and self._late_reports:
+            self._decide(k, timer, None)
 
-    def _on_late_wake(self, k: int, late: int, timer: PeriodicTimer) -> int:
-        """Tick k woke ``late`` ns after its deadline.  If every process was late over a
-        common interval (reports on ``ctl/events``), the host stalled: under ``pause`` the
-        schedule moves on by the stall (the same whole number of periods in every process,
-        computed from the same three reports, so their phases stay as they were) and the
-        emulated robot never sees it; under ``fail`` the run ends.  Otherwise it was this
-        process alone (frozen, starved, SIGSTOPped): nothing shifts, the peers' watchdogs
-        see a lost link, as they must.  Returns the lateness against the schedule now."""
+    def _decide(self, k: int, timer: PeriodicTimer, own) -> bool:
+        """The plant (the emulation's clock) decides whether the late reports it holds (and
+        its own, ``own``) are a stall of the host: either every process was late over a
+        common interval, or the machine's steal time covers the late interval (the hypervisor
+        took the CPU away: a stall of part of the host freezes the processes on it).  A late
+        process alone without steal (frozen, SIGSTOPped, starved) is not: no decision."""
+        reps = list(self._late_reports.values()) + ([own] if own else [])
+        if not reps:
+            return False
+        lo, hi = max(r[0] for r in reps), min(r[1] for r in reps)
+        late_ms = (hi - lo) / 1e6
+        steal = max(r[2] for r in reps)
+        everyone = own is not None and len(reps) == len(NAMES)
+        if hi - lo < self.host_stall_ns // 2 or not (everyone or steal >= 0.5 * late_ms):
+            if own is None:
+                # reports too old to belong together with anything still to come: drop them
+                now = monotonic_ns()
+                for n in [n for n, r in self._late_reports.items() if now - r[1] > 4 * STALL_WAIT_NS]:
+                    del self._late_reports[n]
+            return False
+        self._late_reports.clear()
         P = self.period_ns
-        deadline = timer.deadline_ns(k)
-        wake = deadline + late
-        self._ctl("stall", tick=k, deadline_ns=deadline, wake_ns=wake)
-        need = [n for n in NAMES if n != self.node.name]
-        end = monotonic_ns() + STALL_WAIT_NS
+        shift = (int(hi - lo) // P + 1) * P
+        why = ("every process late" if everyone else f"hypervisor steal {steal:.0f} ms")
+        fail = self.host_stall == "fail" or shift // P > MAX_PAUSE_TICKS
+        for _ in range(2):
+            self._ctl("shift", stall=lo, shift_ns=shift, stall_ms=(hi - lo) / 1e6, fail=fail, why=why, tick=k)
+        self._apply_shift(k, timer, lo, shift, (hi - lo) / 1e6, fail, why)
+        return True
 
-        def common():
-            reps = [(deadline, wake)] + [self._stall_reports[n] for n in need if n in self._stall_reports]
-            lo, hi = max(d for d, _ in reps), min(w for _, w in reps)
-            return len(reps), lo, hi
-
-        while True:
-            self._poll_ctl()
-            n, lo, hi = common()
-            if n == len(NAMES) and hi - lo >= self.host_stall_ns // 2:
-                break
-            if monotonic_ns() >= end:
-                self._event("late_wake", k, late_ms=late / 1e6,
-                            cause=f"{self.node.name} woke {late / 1e6:.1f} ms late, alone (not a host "
-                                  f"stall): its peers' watchdogs see a lost link")
-                return late
-            sleep_until_ns(monotonic_ns() + 200_000)
-        for peer in need:                    # each report serves one stall
-            self._stall_reports.pop(peer, None)
-        stall = hi - lo
-        shift = (stall // P + 1) * P
-        self._event("host_stall", k, stall=lo, stall_ms=stall / 1e6, paused_ms=shift / 1e6,
+    def _apply_shift(self, k, timer, stall: int, shift: int, stall_ms: float, fail: bool, why: str):
+        if stall in self._shifts_applied:
+            return
+        self._shifts_applied.add(stall)
+        self._event("host_stall", k, stall=stall, stall_ms=stall_ms, paused_ms=0.0 if fail else shift / 1e6,
                     policy=self.host_stall,
-                    cause=f"host stall of {stall / 1e6:.1f} ms (all processes late): "
-                          + ("emulated time paused" if self.host_stall == "pause" else "run stopped"))
-        if self.host_stall == "fail":
-            raise RunError(f"host stall of {stall / 1e6:.1f} ms at tick {k} (all processes late; "
-                           f"--host-stall fail)")
+                    cause=f"host stall of {stall_ms:.1f} ms ({why}): "
+                          + ("run stopped" if fail else "emulated time paused"))
+        if fail:
+            self._stall_error = (f"host stall of {stall_ms:.1f} ms at tick {k} ({why}; "
+                                 + ("--host-stall fail)" if self.host_stall == "fail" else
+                                    f"longer than the {MAX_PAUSE_TICKS} ticks a pause may last)"))
+            return
         timer.epoch_ns += shift
         self._epoch += shift
-        now = monotonic_ns()
-        return max(0, now - timer.deadline_ns(k))
+
+    def _on_late_wake(self, k: int, late: int, timer: PeriodicTimer) -> int:
+        """Tick k woke ``late`` ns after its deadline: report it (with the steal time since
+        the last sample) and wait briefly for the plant's decision.  Under ``pause`` a host
+        stall moves every process's schedule on by the same whole number of periods, so
+        their phases stay as they were and the emulated robot never sees the stall; under
+        ``fail`` the run ends.  Otherwise it was this process alone: nothing shifts, the
+        peers' watchdogs see a lost link, as they must.  Returns the lateness now."""
+        deadline = timer.deadline_ns(k)
+        wake = deadline + late
+        steal_ms = max(0.0, (read_steal_ns() - self._steal_base) / 1e6)
+        own = (deadline, wake, steal_ms, k)
+        n0 = len(self._shifts_applied)
+        if self.node.name != "plant":
+            self._ctl("late", tick=k, deadline_ns=deadline, wake_ns=wake, steal_ms=steal_ms)
+        end = monotonic_ns() + STALL_WAIT_NS
+        while True:
+            self._poll_ctl(k, timer)
+            if self.node.name == "plant" and self._decide(k, timer, own):
+                break
+            if len(self._shifts_applied) > n0 or monotonic_ns() >= end:
+                break
+            sleep_until_ns(monotonic_ns() + 200_000)
+        if self._stall_error:
+            raise RunError(self._stall_error)
+        if len(self._shifts_applied) == n0:
+            self._event("late_wake", k, late_ms=late / 1e6, steal_ms=steal_ms,
+                        cause=f"{self.node.name} woke {late / 1e6:.1f} ms late, alone (not a host "
+                              f"stall): its peers' watchdogs see a lost link")
+            return late
+        return max(0, monotonic_ns() - timer.deadline_ns(k))
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
@@ -391,13 +446,22 @@ class ProcessRunner:
             from .viz import RerunLogger
             live = RerunLogger(node.name, self.run_id, self.sc, connect=self.viewer)
         hook = live.log_arrays if live else None
-        rec = Recorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
-                       {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook)
+        # records leave the tick thread: rows go into a shared-memory ring that a low-priority
+        # writer process turns into the Arrow file (common.ring); both writers start in parallel
+        # the ring holds the whole run up to a minute (a starved writer never costs a row
+        # there), 64 s of rows beyond
+        cap = min(node.last - node.first + 2, RING_ROWS_MAX)
+        rec = RingRecorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
+                           {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook,
+                           log=self.log, wait_ready=False, capacity=cap)
         in_links = list(self.inputs)
         tcols = (["lateness_us", "wait_us", "compute_us", "missed"] + [f"age_ticks_{l}" for l in in_links]
                  + [f"latency_us_{l}" for l in in_links])
-        trec = Recorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
-                        on_flush=hook)
+        trec = RingRecorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
+                            on_flush=hook, log=self.log, wait_ready=False, capacity=cap)
+        rec.wait_ready()
+        trec.wait_ready()
+        self._recorders = {"record": rec, "timing": trec}
         self._sched_desc = describe_scheduling()     # as ticking (the wrap-up drops it)
         epoch = self.handshake()
         self._epoch = epoch
@@ -428,6 +492,7 @@ class ProcessRunner:
         # no garbage collection inside the loop: what set-up left is frozen (never scanned),
         # the collector is off while ticking and runs once after (cyclic garbage of the loop,
         # counted in the summary)
+        self._steal_sample()
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()
@@ -440,6 +505,12 @@ class ProcessRunner:
             t_start = time.perf_counter()       # the run's wall time starts at the epoch
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
+                if realtime:
+                    self._poll_ctl(k, timer)         # the plant's stall decisions (and reports)
+                    if self._stall_error:
+                        raise RunError(self._stall_error)
+                    if k % 8 == 0:
+                        self._steal_sample()
                 if late >= stall_ns and k > node.first:
                     # checked once per episode: while a process catches up after a lone
                     # late wake-up, its next ticks are late too, and are not stalls
@@ -506,8 +577,7 @@ class ProcessRunner:
                     self.inputs[l].used_latency_us if l in ages else float("nan") for l in in_links))
                 if time.monotonic() - status_t > STATUS_EVERY_S:
                     status_t = time.monotonic()
-                    if realtime:
-                        self._poll_ctl()
+
                     el = time.perf_counter() - t_start
                     self._ctl("status", tick=k, ticks=node.last + 1, rtf=(k * dt) / el if el > 0 else 0.0,
                               worst_late_us=worst_late / 1e3)
@@ -528,8 +598,7 @@ class ProcessRunner:
                 gc.enable()
             gc.unfreeze()
             watch.stop.set()
-            rec.close()
-            trec.close()
+            self.recording = {name: r.close() for name, r in self._recorders.items()}
         self.gc_collected = gc.collect()
         self.missed = missed
         wall = time.perf_counter() - t_start
@@ -599,6 +668,7 @@ class ProcessRunner:
                                              ("frozen_since_tick", getattr(self.node, "frozen_since", -1)))
                            if v not in ("", -1)},
                 "gc_collected_after_run": getattr(self, "gc_collected", None),
+                "recording": getattr(self, "recording", None),
                 "pid": os.getpid(),
                 "scheduling": {**getattr(self, "_sched_desc", describe_scheduling()), **self.sched}, "timing": timing}
 

@@ -137,6 +137,13 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
             reasons["host_stall"].append(f"{p}: {err}")
         else:
             reasons["fault"].append(f"{p}: {err}")
+    for p, m in sorted(metas.items()):
+        for name, st in sorted((m.get("recording") or {}).items()):
+            if st and st.get("dropped"):
+                reasons["fault"].append(f"{p}: {st['dropped']} {name} rows dropped (the record writer "
+                                        f"fell a whole ring behind)")
+            if st and st.get("error"):
+                reasons["fault"].append(f"{p}: {name} recorder: {st['error']}")
     for p in expected_processes:
         if p not in metas:
             reasons["fault"].append(f"{p}: no summary (meta_{p}.json): the process died")

@@ -444,10 +444,9 @@ def test_killed_slave_ends_the_run_with_an_error_naming_it(procs, tmp_path):
         a = to_arrays(table)
         assert table.num_rows > 0
         assert list(a["tick"]) == list(range(table.num_rows))
-        if n == "slave":      # killed: whole batches only (it may have lost the last one)
-            assert table.num_rows % sc.run.flush_ticks == 0
-        else:                 # stopped cleanly: the last partial batch is flushed
-            assert complete, n
+        # killed or not, the record's writer process (common.ring) drained every row the
+        # process appended and closed the stream
+        assert complete, n
     # the records of the survivors are usable: merged, they give the ticks all three kept
     a, _, _ = load_run(run)
     assert len(a["tick"]) == min(_rows(run / f"record_{n}.arrows") for n in NAMES)

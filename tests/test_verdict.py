@@ -80,6 +80,9 @@ def test_decide_order_and_thresholds():
     intr = {**stall, "master": _meta(err="interrupted (SIGINT/SIGTERM)")}
     assert d(events=brake, metas=intr, mode="realtime", partial=False)[0] == "interrupted"
     assert d(events=[], metas={}, mode="reference", partial=False, faults={"slave": "non-finite"})[0] == "fault"
+    lossy = {**ok, "plant": {**_meta(), "recording": {"record": {"dropped": 3, "error": None}}}}
+    v, why = d(events=[], metas=lossy, mode="realtime", partial=False)
+    assert v == "fault" and "3 record rows dropped" in why[0]
     assert set(verdict.EXIT) == set(verdict.ORDER) and verdict.EXIT["ok"] == 0
     assert len(set(verdict.EXIT.values())) == len(verdict.EXIT)
 
@@ -129,15 +132,13 @@ def _pids(out: Path, deadline: float) -> dict[str, int]:
     return pids
 
 
-def _wait_rows(out: Path, rows: int, deadline: float):
-    while True:
+def _wait_running(console: Path, after_s: float, deadline: float):
+    """Until ``after_s`` after the start (the console's "running" line; the records are
+    written by low-priority processes, which a busy machine may hold back)."""
+    while "all three processes ready; running" not in console.read_text():
         assert time.monotonic() < deadline, "the run did not get going"
-        try:
-            if read_table(out / "record_plant.arrows")[0].num_rows >= rows:
-                return
-        except (OSError, ValueError):
-            pass
-        time.sleep(0.05)
+        time.sleep(0.02)
+    time.sleep(after_s + 0.3)            # the common epoch is 0.3 s after the start message
 
 
 def _finish(p, log, timeout=240):
@@ -170,7 +171,7 @@ def test_frozen_process_in_real_time(tmp_path, who):
     try:
         deadline = time.monotonic() + 120
         pids = _pids(out, deadline)
-        _wait_rows(out, 1200, deadline)
+        _wait_running(tmp_path / f"frz{who}.console", 1.2, deadline)
         victims = [pids["slave"]] if who == "slave" else [pids[n] for n in ("plant", "slave", "master")]
         _stop_all(victims, signal.SIGSTOP)
         time.sleep(0.06)
@@ -211,7 +212,7 @@ def test_host_stall_fail_policy_ends_the_run(tmp_path):
     try:
         deadline = time.monotonic() + 120
         pids = _pids(out, deadline)
-        _wait_rows(out, 1200, deadline)
+        _wait_running(tmp_path / "stallfail.console", 1.2, deadline)
         victims = [pids[n] for n in ("plant", "slave", "master")]
         _stop_all(victims, signal.SIGSTOP)
         time.sleep(0.06)
