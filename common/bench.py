@@ -86,6 +86,8 @@ class BenchConfig:
     scenario: str = str(DEFAULT_SCENARIO)
     run_emulator: bool = True
     keep_rrd: bool = False            # keep the emulator runs' rerun recordings (*.rrd)
+    soak_runs: int = 3                # common.soak section: real-time runs beside load_procs burners
+    soak_floor_s: float = 2.0         # its bare-loop floor, per condition
 
     @classmethod
     def for_mode(cls, quick: bool, scenario: str | None = None) -> "BenchConfig":
@@ -97,6 +99,7 @@ class BenchConfig:
             c.unix_pings = c.zenoh_pings = 1_000
             c.emulator_ticks = 3_000
             c.lockstep_ticks = 2_000
+            c.soak_runs = 0               # the soak section is not part of --quick (teleop soak)
         return c
 
 
@@ -1356,6 +1359,7 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
     em: dict = {}
     raw: dict = {}
     floors: dict = {}
+    soak_sec = None
     try:
         with tempfile.TemporaryDirectory(prefix="bench-", dir="/tmp") as tmp:
             raw, e1 = measure_floors(cfg, children, progress, tmp)
@@ -1367,6 +1371,9 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
             if cfg.run_emulator:
                 em, e2 = measure_emulator(cfg, children, progress, out)
                 errors += e2
+            if cfg.run_emulator and cfg.soak_runs:
+                soak_sec, e3 = measure_soak(cfg, children, progress, out)
+                errors += e3
     finally:
         children.stop_all()
     notes = ["Per-link one-way latencies come from the runtime's summary in meta_<name>.json, "
@@ -1385,6 +1392,8 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
     machine["run"] = {"quick": cfg.quick, "started": started, "runtime_s": progress.elapsed(),
                       "out": str(out), "loadavg_end": load_end, "notes": notes, "errors": errors}
     bench = build_bench(machine, floors, em)
+    if soak_sec is not None:
+        bench["soak"] = soak_sec
     progress.say("writing bench.json, bench.md, histograms")
     images = []
     try:
@@ -1408,8 +1417,22 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
         notes.append(f"floors_raw.npz not written: {e}")
     machine["run"]["runtime_s"] = progress.elapsed()
     (out / "bench.json").write_text(json.dumps(bench, indent=1, default=_json_default))
-    (out / "bench.md").write_text(render_markdown(bench, images))
+    from .soak import bench_markdown
+    (out / "bench.md").write_text(render_markdown(bench, images) + bench_markdown(bench.get("soak")))
     return bench, (1 if errors else 0)
+
+
+def measure_soak(cfg: BenchConfig, children: Children, progress: Progress, out: Path):
+    """The soak section (:mod:`common.soak`, into ``out/soak``); returns (section, errors).
+    Runs that are not ``ok`` are results, not harness errors."""
+    from . import soak
+    try:
+        return soak.bench_section(cfg, children, progress, out / "soak"), []
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:
+        progress.note(f"soak FAILED: {type(e).__name__}: {e}")
+        return {"error": f"{type(e).__name__}: {e}"}, [f"soak: {type(e).__name__}: {e}"]
 
 
 def _json_default(o):

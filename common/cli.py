@@ -187,6 +187,13 @@ def main(argv=None) -> int:
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", help="write bench_compute.json here")
     b.set_defaults(fn=cmd_bench)
+    sk = sub.add_parser("soak", help="N real-time runs of `teleop start` (optionally beside CPU "
+                        "burners) tabulated with the bare-loop floor: soak.md, soak.json, soak.png",
+                        epilog="exit status: 0 every run's verdict ok, 1 otherwise, 2 bad arguments, "
+                        "130 interrupted")
+    from .soak import add_arguments as soak_args
+    soak_args(sk)
+    sk.set_defaults(fn=lambda a: __import__("common.soak", fromlist=["main"]).main(a))
     args = p.parse_args(argv)
     from .config import ScenarioError
     try:

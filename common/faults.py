@@ -2,9 +2,11 @@
 
 Each row of ``faults.json``: ``fault``, ``detected_after_ms`` (from the injection to the
 detection: a survivor's error for a killed peer, the watchdog's transition for lost
-messages), ``safe_state_reached``, ``records_complete`` (survivors' records complete, the
-killed process's record readable and short of the survivors' by at most one flush
-interval), ``messages_rejected`` and ``messages_applied`` (bad messages: rejected by the
+messages), ``safe_state_reached`` (a killed process: under ``teleop start``, every survivor
+ended by itself naming it and its own record ends with its safe-state flag set,
+:data:`SAFE_FLAGS`), ``records_complete`` (survivors' records complete, the
+killed process's record readable and short of the tick it was killed at by at most one
+flush interval), ``messages_rejected`` and ``messages_applied`` (bad messages: rejected by the
 decoder; applied: 0 when the run is bit-identical to the reference without them).
 """
 from __future__ import annotations
@@ -29,6 +31,8 @@ from .nodes import NAMES
 from .record import read_table, to_arrays
 from .rtclock import monotonic_ns
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def _spawn(sc_path, run_id, out, mode, ticks):
     procs = {}
@@ -51,59 +55,223 @@ def _reap(procs, timeout=60.0):
             p.wait()
 
 
-def _wait_records(path: Path, min_bytes: int, timeout=60.0) -> bool:
+def _wait_records(path: Path, min_bytes: int, timeout=60.0, proc=None) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if path.exists() and path.stat().st_size >= min_bytes:
             return True
+        if proc is not None and proc.poll() is not None:
+            return False
         time.sleep(0.05)
     return False
 
 
-def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 30000) -> dict:
-    run_id = f"f{victim[0]}{mode[0]}{os.getpid() % 10000}"
-    out = workdir / f"kill-{victim}-{mode}"
-    out.mkdir(parents=True, exist_ok=True)
-    procs = _spawn(sc_path, run_id, out, mode, ticks)
-    row = {"fault": f"kill -9 {victim} ({mode})"}
+# the safe-state flag(s) of each process, in its own record (record_<process>.arrows)
+SAFE_FLAGS = {"plant": ("plant_safe_state",),
+              "slave": ("slave_hold", "slave_no_state", "slave_protective_stop"),
+              "master": ("master_feedback_lost",)}
+
+
+def survivor_safe_states(run_dir: Path, survivors) -> dict:
+    """Each survivor's safe-state flags at the end of the run, read from its own record:
+    ``{name: {"last_tick", "flags": {column: value at the last row}, "safe"}}``; ``safe``
+    when one of its flags is set on its last recorded row (the plant braked; the slave
+    holding, without joint state, or in a protective stop; the master no longer rendering
+    force)."""
+    out = {}
+    for n in survivors:
+        e = {"last_tick": None, "flags": {}, "safe": False}
+        try:
+            t, _ = read_table(Path(run_dir) / f"record_{n}.arrows")
+        except (OSError, ValueError) as ex:
+            e["error"] = str(ex)
+            t = None
+        if t is not None and t.num_rows:
+            e["last_tick"] = int(t.column("tick")[-1].as_py())
+            for c in SAFE_FLAGS[n]:
+                if c in t.column_names:
+                    e["flags"][c] = float(t.column(c)[-1].as_py())
+            e["safe"] = any(v > 0.5 for v in e["flags"].values())
+        out[n] = e
+    return out
+
+
+def survivors_safe(run_dir: Path, victim: str) -> tuple[bool, dict]:
+    """The safety check of a killed-process row: (every survivor's own record ends in its
+    safe state, the per-survivor states of :func:`survivor_safe_states`)."""
+    states = survivor_safe_states(run_dir, [n for n in NAMES if n != victim])
+    return bool(states) and all(e["safe"] for e in states.values()), states
+
+
+def unsafe_survivors(states: dict) -> list[str]:
+    """Survivors whose record does not end in a safe state, as ``name (col=v, ... at tick k)``."""
+    out = []
+    for n, e in states.items():
+        if e["safe"]:
+            continue
+        what = ", ".join(f"{c}={v:g}" for c, v in e["flags"].items()) or e.get("error", "no rows")
+        at = f" at its last tick {e['last_tick']}" if e["last_tick"] is not None else ""
+        out.append(f"{n} ({what}{at})")
+    return out
+
+
+def _children_of(pid: int) -> list[int]:
+    kids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                st = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            if int(st[st.rfind(")") + 2:].split()[1]) == pid:
+                kids.append(int(d))
+    return kids
+
+
+def _cmdline(pid: int) -> str:
     try:
-        ok = _wait_records(out / f"record_{victim}.arrows", 400_000)
-        t_kill = monotonic_ns()
-        os.killpg(procs[victim].pid, signal.SIGKILL)
-        procs[victim].wait()
-        survivors = {n: p for n, p in procs.items() if n != victim}
-        _reap(survivors, 60.0)
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _emulator_pid(start_pid: int, name: str, run_id: str) -> int | None:
+    """The pid of process ``name`` of this run, a child of the ``teleop start`` process."""
+    for c in _children_of(start_pid):
+        cl = _cmdline(c)
+        if f"-m {name}_proc" in cl and run_id in cl:
+            return c
+    return None
+
+
+def _killpg_ours(pid: int, run_id: str, sig=signal.SIGKILL, group=True):
+    """Signal ``pid`` (a session leader started for this run), or its process group, if its
+    command line still names this run (a recycled pid is never signalled)."""
+    if run_id in _cmdline(pid):
+        try:
+            (os.killpg if group else os.kill)(pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def _group_members(pgid: int) -> list[int]:
+    """Live processes in process group ``pgid`` (e.g. a killed process's record writer)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                st = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            f = st[st.rfind(")") + 2:].split()
+            if int(f[2]) == pgid and f[0] != "Z":
+                out.append(int(d))
+    return out
+
+
+def _remove_run_sockets(run_id: str, victim: str):
+    """The killed process's unix socket (start removes the run's sockets itself; this is for
+    whatever it left)."""
+    from . import transport
+    try:
+        if hasattr(transport, "remove_socket_dir"):
+            transport.remove_socket_dir(run_id)
+        else:
+            ep = transport.mesh_endpoints(None, run_id, [victim])[victim]
+            if transport.remove_stale_socket(ep):
+                Path(ep.split("/", 1)[1].split("?", 1)[0] + ".lock").unlink(missing_ok=True)
+    except (OSError, RuntimeError, ValueError):
+        pass
+
+
+def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 30000) -> dict:
+    """``kill -9`` of ``victim`` mid-run under ``teleop start`` (what scripts/start_all.sh
+    runs): the survivors must notice, tick on to their safe states (each one's flag set at
+    the end of its own record), exit by themselves with an error naming the victim, and
+    leave readable records."""
+    from .procutil import stop_groups
+    run_id = f"f{victim[0]}{mode[0]}{os.getpid() % 10000}"
+    out = (workdir / f"kill-{victim}-{mode}").resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    survivors = [n for n in NAMES if n != victim]
+    row = {"fault": f"kill -9 {victim} ({mode})"}
+    cmd = [sys.executable, "-m", "common.cli", "start", "--mode", mode, "--scenario", str(Path(sc_path).resolve()),
+           "--run-id", run_id, "--out", str(out), "--ticks", str(ticks), "--peer-timeout", "20",
+           "--join-timeout", "60", "--no-figures"]
+    log = open(out / "start.log", "w")
+    start = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             start_new_session=True, cwd=str(ROOT))
+    t_kill = None
+    pids: dict[str, int] = {}
+    try:
+        ok = _wait_records(out / f"record_{victim}.arrows", 400_000, proc=start)
+        for n in NAMES:
+            if (pid := _emulator_pid(start.pid, n, run_id)) is not None:
+                pids[n] = pid
+        if ok and victim in pids:
+            # the process alone, as a crash would: its record writer (common.ring, same
+            # process group) sees it die and drains what it had appended
+            t_kill = monotonic_ns()
+            _killpg_ours(pids[victim], run_id, group=False)
+        try:
+            start.wait(120.0)
+        except subprocess.TimeoutExpired:
+            pass
     finally:
-        _reap(procs, 5.0)
-    metas = {n: json.loads((out / f"meta_{n}.json").read_text()) for n in NAMES if n != victim
-             and (out / f"meta_{n}.json").exists()}
+        if start.poll() is None:
+            stop_groups([start], signal.SIGINT, 20.0)
+        for pid in pids.values():                 # whatever start left (it should leave nothing)
+            _killpg_ours(pid, run_id)
+        if victim in pids:                        # the killed process's writer ends by itself
+            end = time.monotonic() + 15.0
+            while _group_members(pids[victim]) and time.monotonic() < end:
+                time.sleep(0.1)
+            for pid in _group_members(pids[victim]):
+                if "common.ring" in _cmdline(pid):
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except (ProcessLookupError, PermissionError):
+                        pass
+        log.close()
+        _remove_run_sockets(run_id, victim)
+    metas = {n: json.loads((out / f"meta_{n}.json").read_text()) for n in survivors
+             if (out / f"meta_{n}.json").exists()}
     det = [m["peer_gone"]["monotonic_ns"] for m in metas.values() if m.get("peer_gone")]
-    named = all(victim in (m.get("error") or "") for m in metas.values()) and len(metas) == 2
-    exits = {n: procs[n].returncode for n in NAMES if n != victim}
-    row["detected_after_ms"] = (max(det) - t_kill) / 1e6 if len(det) == 2 and ok else None
-    last, flags = {}, {}
+    errors = {n: (metas.get(n) or {}).get("error") for n in survivors}
+    # each survivor ended by itself (the runtime's error names the lost peer), not stopped
+    named = all(victim in (errors[n] or "") for n in survivors)
+    row["detected_after_ms"] = (max(det) - t_kill) / 1e6 if len(det) == len(survivors) and t_kill else None
+    last = {}
     complete = True
-    # the survivor whose watchdog must fire, and the record column that shows it
-    expect = {"plant": ("slave", "slave_no_state"), "slave": ("plant", "plant_safe_state"),
-              "master": ("slave", "slave_hold")}[victim]
     for n in NAMES:
-        t, c = read_table(out / f"record_{n}.arrows")
-        last[n] = int(t.column("tick").to_numpy()[-1]) if t.num_rows else -1
+        try:
+            t, c = read_table(out / f"record_{n}.arrows")
+        except (OSError, ValueError):
+            t, c = None, False
+        last[n] = int(t.column("tick")[-1].as_py()) if t is not None and t.num_rows else -1
         if n != victim:
             complete &= c
-        if n == expect[0] and t.num_rows:
-            flags[expect[1]] = bool(np.any(t.column(expect[1]).to_numpy() > 0.5))
+    all_safe, states = survivors_safe(out, victim)
     gone_tick = min((m["peer_gone"]["tick"] for m in metas.values() if m.get("peer_gone")), default=None)
     sc = config.load(sc_path)
-    lost_ok = gone_tick is not None and last[victim] >= gone_tick - sc.run.flush_ticks - 3
-    row["safe_state_reached"] = bool(named and all(rc not in (0, None) for rc in exits.values())
-                                     and flags.get(expect[1]))
+    # the victim's tick when it was killed: in real time the survivors ticked on while they
+    # noticed; in lock-step they cannot run ahead of it (they wait for its messages)
+    kill_tick = None
+    if gone_tick is not None:
+        kill_tick = gone_tick - (int(row["detected_after_ms"] / (sc.run.period_s * 1e3))
+                                 if mode == "realtime" and row["detected_after_ms"] is not None else 0)
+    lost_ok = kill_tick is not None and last[victim] >= kill_tick - sc.run.flush_ticks - 3
+    row["safe_state_reached"] = bool(t_kill and named and start.returncode not in (0, None)
+                                     and all_safe)
     row["records_complete"] = bool(complete and lost_ok)
     row["messages_rejected"] = sum(sum(i["rejected"].values()) for m in metas.values()
                                    for i in m["timing"]["inputs"].values())
     row["messages_applied"] = 0
-    row["detail"] = {"exit_codes": exits, "errors": {n: m.get("error") for n, m in metas.items()},
-                     "last_recorded_tick": last, "peer_gone_tick": gone_tick, "safe_state_flags": flags}
+    row["detail"] = {"start_exit_code": start.returncode, "errors": errors,
+                     "ended_by_themselves": named, "last_recorded_tick": last, "peer_gone_tick": gone_tick,
+                     "kill_tick_estimate": kill_tick,
+                     "safe_states": states, "unsafe_survivors": unsafe_survivors(states),
+                     "killed": t_kill is not None}
     return row
 
 
@@ -225,8 +393,10 @@ def main(args) -> int:
                    "records_complete": False, "messages_rejected": 0, "messages_applied": 0,
                    "detail": {"harness_error": f"{type(e).__name__}: {e}"}}
         rows.append(row)
+        why = "; ".join((row.get("detail") or {}).get("unsafe_survivors") or [])
         print(f"{'ok' if row['safe_state_reached'] and row['records_complete'] else 'NOT OK'} "
-              f"({time.monotonic() - t0:.0f} s)", flush=True)
+              f"({time.monotonic() - t0:.0f} s)" + (f"  not in a safe state at the end: {why}" if why else ""),
+              flush=True)
     (out / "faults.json").write_text(json.dumps(rows, indent=1))
     w = max(len(r["fault"]) for r in rows)
     print(f"\n{'fault':{w}s}  detected [ms]  safe  records  rejected  applied")

@@ -46,6 +46,59 @@ def _stop(procs, sig=signal.SIGTERM, grace_s=5.0):
     stop_groups(procs.values(), sig, grace_s)
 
 
+SURVIVOR_MARGIN_TICKS = 100     # beyond the runtime's grace ticks
+SURVIVOR_WRAPUP_S = 30.0        # after their last tick: summary, rerun recording, exit
+
+
+def _survivor_wait_s(sc) -> float:
+    """How long the others may tick on after a process failed: the runtime's grace (5 +
+    the largest watchdog time, ticks in which the watchdogs bring a survivor to its safe
+    state, see common/runtime.py) plus a margin, and 2 s for noticing the loss."""
+    sf = sc.safety
+    grace = 5 + max(sf.plant_command_timeout_ticks, sf.slave_master_timeout_ticks,
+                    sf.slave_state_timeout_ticks, sf.master_feedback_timeout_ticks)
+    return (grace + SURVIVOR_MARGIN_TICKS) * sc.run.period_s + 2.0
+
+
+class _Survivors:
+    """After the first failure the survivors are not signalled at once: each ticks on for
+    its grace ticks (its watchdogs take it to its safe state, recorded) and exits by
+    itself.  Bounded: a process that stops ticking (its summary ``meta_<name>.json`` is
+    written) or exits gives the others ``wait_s`` again (it is a loss for its peers, and in
+    lock-step they wait for it until it has gone); once every one left has stopped ticking
+    they get ``SURVIVOR_WRAPUP_S`` to finish (rerun recording) and exit; then the rest are
+    stopped."""
+
+    def __init__(self, out: Path, wait_s: float, launched_wall: float):
+        self.out, self.wait_s, self.launched = out, wait_s, launched_wall
+        self.until = None
+        self.changes = 0
+
+    def _done_ticking(self, name) -> bool:
+        try:
+            return (self.out / f"meta_{name}.json").stat().st_mtime >= self.launched
+        except OSError:
+            return False
+
+    def expired(self, procs, failed) -> bool:
+        now = time.monotonic()
+        alive = [n for n, p in procs.items() if p.poll() is None]
+        changes = len(procs) - len(alive) + sum(self._done_ticking(n) for n in procs)
+        if self.until is None:
+            print(f"start: {failed[0]} failed (exit {failed[1]}); letting {', '.join(alive)} tick on to "
+                  f"a safe state and exit (up to {self.wait_s:.1f} s)", flush=True)
+        if self.until is None or changes > self.changes:
+            self.until, self.changes = now + self.wait_s, changes
+        if now <= self.until:
+            return False
+        if all(self._done_ticking(n) for n in alive):
+            if now <= self.until + SURVIVOR_WRAPUP_S:
+                return False
+        print(f"start: {', '.join(alive)} still running after the failure of {failed[0]}; stopping "
+              f"{'it' if len(alive) == 1 else 'them'}", flush=True)
+        return True
+
+
 def _progress_bus(run_id, transport, out=None, secure=None):
     """A connect-only Zenoh session to the three listeners, for status events (as the
     ``observer`` user, which may only subscribe, when the run is secured)."""
@@ -119,14 +172,16 @@ def main(args) -> int:
         status: dict[str, dict] = {}
         started = False
         last_print = 0.0
+        survivors = _Survivors(out, _survivor_wait_s(sc), time.time())
         while True:
             for name, p in procs.items():
                 rc = p.poll()
                 if rc not in (None, 0) and failed is None:
                     failed = (name, rc)
-            if failed or all(p.poll() is not None for p in procs.values()):
-                if not skip or failed or all(p.poll() is not None for p in procs.values()):
-                    break
+            if all(p.poll() is not None for p in procs.values()):
+                break
+            if failed and survivors.expired(procs, failed):
+                break
             if sub is not None:
                 for raw in sub.drain():
                     try:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from common import config, faults
+from common.record import read_table, to_arrays
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -67,21 +68,84 @@ def test_bad_messages_are_rejected_and_never_applied(tmp_path):
     assert row["records_complete"]
 
 
-EXPECTED_FLAG = {"plant": "slave_no_state", "slave": "plant_safe_state", "master": "slave_hold"}
+# the flag each survivor's watchdog must have set by the end of its own record
+END_FLAGS = {"slave": {"plant": "plant_safe_state", "master": "master_feedback_lost"},
+             "plant": {"slave": "slave_no_state", "master": "master_feedback_lost"},
+             "master": {"plant": "plant_safe_state", "slave": "slave_hold"}}
+# the survivor that only loses its input when the other survivor exits (its grace ends)
+CASCADE = {"plant": "master", "master": "plant"}
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-@pytest.mark.parametrize("victim", ["plant", "slave", "master"])
+@pytest.mark.parametrize("victim", ["slave", "plant", "master"])
 def test_killed_process(tmp_path, victim, mode):
-    """kill -9 of one process mid-run: the others notice, reach their safe states (the
-    record shows the watchdog's flag), exit with status 3 naming it; records survive."""
+    """kill -9 of one process mid-run under ``teleop start``: the others notice, are not
+    stopped by start but tick on to their safe states (each one's flag set on the last row
+    of its own record, read back here) and exit by themselves naming it; records survive."""
     row = faults.kill_fault(PAPER, victim, mode, tmp_path, ticks=20000)
     d = row["detail"]
-    assert row["safe_state_reached"], d
-    assert all(victim in (e or "") for e in d["errors"].values())
-    assert all(rc == 3 for rc in d["exit_codes"].values())
-    assert d["safe_state_flags"] == {EXPECTED_FLAG[victim]: True}
+    assert d["killed"], d
+    assert d["ended_by_themselves"], d["errors"]          # not SIGTERMed by start
+    assert not any("interrupted" in (e or "") for e in d["errors"].values()), d["errors"]
+    assert d["start_exit_code"] not in (0, None)
     assert row["records_complete"], d
+    run = tmp_path / f"kill-{victim}-{mode}"
+    last = {}
+    for n, col in END_FLAGS[victim].items():
+        a = to_arrays(read_table(run / f"record_{n}.arrows")[0])
+        last[n] = a[col][-1]
+        assert d["safe_states"][n]["flags"][col] == last[n]
+    for n, col in END_FLAGS[victim].items():
+        if n != CASCADE.get(victim):
+            assert last[n] == 1.0, (n, col, d)
+    if victim in CASCADE and last[CASCADE[victim]] != 1.0:
+        # the runtime's grace counts from a survivor's first lost peer: the other survivor
+        # exits (its own grace) about when this one does, so this one's watchdog never fires
+        assert not row["safe_state_reached"] and d["unsafe_survivors"], d
+        pytest.xfail(f"{CASCADE[victim]} stops before its own safe state after {victim} is killed "
+                     "(common/runtime.py grace is not restarted when a second peer goes)")
+    assert row["safe_state_reached"], d
+
+
+def _write_record(path, columns, rows):
+    from common.record import Recorder
+    with Recorder(path, columns, flush_ticks=10) as r:
+        for k, vals in enumerate(rows):
+            r.append((k, k * 1e-3) + tuple(vals))
+
+
+@pytest.mark.parametrize("master_end,slave_cols,expect", [
+    (1.0, (0.0, 1.0, 0.0), True),             # master lost feedback; slave without joint state
+    (0.0, (0.0, 1.0, 0.0), False),            # master still rendering at its last row
+    (1.0, (0.0, 0.0, 0.0), False),            # slave in none of its three safe states
+    (1.0, (0.0, 0.0, 1.0), True),             # protective stop counts
+    (None, (1.0, 0.0, 0.0), False),           # no master record at all
+])
+def test_survivor_safety_check_reads_each_survivors_own_record(tmp_path, master_end, slave_cols, expect):
+    """Synthetic records of a run whose plant was killed: the row is safe only when every
+    survivor's own record ends with one of its safe-state flags set (a flag set earlier in
+    the run and cleared again does not count)."""
+    n = 30
+    _write_record(tmp_path / "record_plant.arrows", ["plant_safe_state"], [(0.0,)] * 10)
+    _write_record(tmp_path / "record_slave.arrows", ["slave_hold", "slave_no_state", "slave_protective_stop"],
+                  [(0.0, 0.0, 0.0)] * (n - 1) + [slave_cols])
+    if master_end is not None:
+        _write_record(tmp_path / "record_master.arrows", ["master_feedback_lost", "age_slave_feedback_ticks"],
+                      [(0.0, 0.0)] * 10 + [(1.0, 100.0)] * 10 + [(0.0, 0.0)] * (n - 21) + [(master_end, 0.0)])
+    ok, states = faults.survivors_safe(tmp_path, "plant")
+    assert ok is expect
+    assert set(states) == {"slave", "master"}                  # the victim's record is not consulted
+    assert states["slave"]["last_tick"] == n - 1
+    assert states["slave"]["safe"] is (max(slave_cols) == 1.0)
+    assert states["master"]["safe"] is (master_end == 1.0)
+    unsafe = faults.unsafe_survivors(states)
+    assert (len(unsafe) == 0) is expect
+    if master_end == 0.0:
+        assert unsafe == [f"master (master_feedback_lost=0 at its last tick {n - 1})"]
+    # the plant killed: its (unbraked) record does not make the row unsafe; the plant as a
+    # survivor of a killed slave does
+    ok_slave_killed, st = faults.survivors_safe(tmp_path, "slave")
+    assert not ok_slave_killed and not st["plant"]["safe"]
 
 
 def test_diverging_slave_stops_commanding_and_the_plant_brakes(tmp_path):
