@@ -194,7 +194,16 @@ def main(argv=None) -> int:
     from .soak import add_arguments as soak_args
     soak_args(sk)
     sk.set_defaults(fn=lambda a: __import__("common.soak", fromlist=["main"]).main(a))
-    args = p.parse_args(argv)
+    tp = sub.add_parser("tap", help="print a live run's messages decoded, or their rates/latencies "
+                        "(like ros2 topic echo/hz; docs/wire.md)")
+    from .tap import add_arguments as tap_args
+    tap_args(tp)
+    tp.set_defaults(fn=lambda a: __import__("common.tap", fromlist=["main"]).main(a))
+    args, extra = p.parse_known_args(argv)
+    if extra and args.cmd == "tap" and not any(e.startswith("-") for e in extra):
+        args.keys += extra           # `teleop tap RUN --count 5 KEY`: keys after options
+    elif extra:
+        p.error(f"unrecognized arguments: {' '.join(extra)}")
     from .config import ScenarioError
     try:
         return args.fn(args)

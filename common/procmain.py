@@ -99,7 +99,7 @@ def main(name: str, argv=None) -> int:
     from .nodes import NAMES, make_node
     from .runtime import ProcessRunner, RunError
     from .system import build
-    from .transport import Bus, mesh_endpoints
+    from .transport import Bus, endpoints_document, run_endpoints, write_endpoints_file
     sec = None
     if args.secure:
         from . import security
@@ -108,14 +108,18 @@ def main(name: str, argv=None) -> int:
         except (ValueError, OSError) as e:
             log(f"{name}: error: cannot set up --secure: {e}")
             return 2
-    eps = mesh_endpoints(None, args.run_id, NAMES,
-                         transport=sec.endpoint_transport if sec and sec.auth == "tls" else args.transport)
+    eps = run_endpoints(args.run_id, NAMES, transport=args.transport, secure=args.secure)
     for item in args.endpoint:
         k, _, v = item.partition("=")
         if k not in NAMES or not v:
             log(f"{name}: error: --endpoint expects NAME=ENDPOINT with NAME in {NAMES}, got {item!r}")
             return 2
         eps[k] = v
+    # before listening: endpoints.json (docs/wire.md) for tools such as `teleop tap`
+    doc = endpoints_document(args.run_id, eps, transport=args.transport, secure=args.secure)
+    if doc["socket_dir_note"]:
+        log(f"{name}: {doc['socket_dir_note']}")
+    write_endpoints_file(out, doc, writer=name)
     # SIGTERM ends the run like Ctrl-C: records are closed, the summary is written
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     runner = None

@@ -107,12 +107,37 @@ def _progress_bus(run_id, transport, out=None, secure=None):
         from . import security
         sec = security.ensure(run_id, out, auth=secure)
         names = tuple(NAMES) + ("observer",)
-        eps = mesh_endpoints(None, run_id, names, transport=sec.endpoint_transport)
+        eps = mesh_endpoints(None, run_id, names, transport="tls" if secure == "tls" else transport)
         bus = Bus.mesh(run_id, "observer", names, endpoints=eps, **sec.mesh_kwargs("observer"))
     else:
         eps = mesh_endpoints(None, run_id, NAMES, transport=transport)
         bus = Bus(run_id, role="connect", endpoints=[], connect=list(eps.values()))
     return bus, bus.subscriber("ctl/events", mode="fifo", depth=1024)
+
+
+def _publish_endpoints(run_id, args, out):
+    """``endpoints.json`` (docs/wire.md), written before any process listens; first the
+    socket directories of dead runs (a SIGKILLed ``teleop start``) are swept."""
+    from .transport import endpoints_document, run_endpoints, sweep_stale_socket_dirs, write_endpoints_file
+    sweep_stale_socket_dirs()
+    secure = getattr(args, "secure", None)
+    eps = run_endpoints(run_id, NAMES, transport=args.transport, secure=secure)
+    doc = endpoints_document(run_id, eps, transport=args.transport, secure=secure)
+    if doc["socket_dir_note"]:
+        print(f"start: {doc['socket_dir_note']}", flush=True)
+    write_endpoints_file(out, doc, writer="teleop start")
+
+
+def _remove_sockets(run_id):
+    """The run's private socket directory goes at the end, also after a killed process."""
+    from .transport import remove_socket_dir
+    try:
+        left = remove_socket_dir(run_id)
+    except OSError as e:
+        print(f"start: socket directory not removed: {e}", file=sys.stderr)
+        return
+    if left:
+        print(f"start: still in use, not removed: {', '.join(left)}", file=sys.stderr)
 
 
 def main(args) -> int:
@@ -152,6 +177,7 @@ def main(args) -> int:
         except OSError as e:
             print(f"start: cannot start the rerun viewer: {e}", file=sys.stderr)
     print(f"run {run_id} ({args.mode}) -> {out}", flush=True)
+    _publish_endpoints(run_id, args, out)
     interrupted = False
     failed = None
     bus = sub = None
@@ -215,6 +241,7 @@ def main(args) -> int:
             f.close()
         if bus is not None:
             bus.close()
+        _remove_sockets(run_id)
     if failed is None and not interrupted:
         for name, p in procs.items():
             if p.returncode not in (0, None):

@@ -46,6 +46,13 @@ Choices, and why
   (``poll_us``, 20 us by default, for the first ms; then 200 us; 1 ms after 10 ms) - never
   a busy loop.  Measured: the timed path costs ~30-70 us more per round trip than
   ``recv(None)``; a Python-callback handler (GIL on Zenoh's thread) was no better.
+* Unix sockets of a default run live in a directory only the OS user who started it can
+  enter (:func:`socket_dir`: ``$XDG_RUNTIME_DIR/teleop/<run-id>`` or
+  ``<tmp>/teleop-<uid>/<run-id>``, mode 0700, created and checked by :class:`Bus` before it
+  listens - a symlink, someone else's directory or one open to others is refused - and
+  removed by the last :class:`Bus` to close, and by ``teleop start`` after the run:
+  :func:`remove_socket_dir`).  Loopback TCP is reachable by every local user.  Each run
+  writes ``endpoints.json`` (:func:`write_endpoints_file`, docs/wire.md).
 * Authentication and access control are off by default; ``security=`` (from
   :mod:`common.security`) adds per-process users or certificates and ACL rules to a
   config, and ``Bus.config`` then holds a redacted copy.  See docs/security.md.
@@ -57,9 +64,11 @@ import ipaddress
 import json
 import os
 import re
+import secrets
 import socket
 import stat
 import tempfile
+import time
 from typing import Iterable, Mapping, Sequence
 
 import zenoh
@@ -78,7 +87,19 @@ __all__ = [
     "tcp_endpoint",
     "free_tcp_port",
     "mesh_endpoints",
+    "run_endpoints",
+    "private_root",
+    "socket_dir",
+    "socket_dir_info",
+    "check_private_dir",
+    "ensure_private_dir",
     "remove_stale_socket",
+    "remove_socket_dir",
+    "sweep_stale_socket_dirs",
+    "ENDPOINTS_FILE",
+    "endpoints_document",
+    "write_endpoints_file",
+    "read_endpoints_file",
     "redact",
     "Bus",
     "Publication",
@@ -178,6 +199,128 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
 
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]")
+_SAFE_RUN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._=@:+-]*")
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,18}")
+#: bytes a socket directory must leave in ``sun_path`` for ``/<name>.sock`` (a process
+#: name of up to 19 bytes; longer names are hashed to ``n-<12 hex>.sock``)
+_NAME_ROOM = 1 + 19 + len(".sock")
+PRIVATE_SUBDIR = "teleop"
+
+
+def _h(*parts: str, n: int = 16) -> str:
+    return hashlib.blake2b("\0".join(parts).encode(), digest_size=n // 2).hexdigest()
+
+
+def _fits(directory: str) -> bool:
+    return len(os.fsencode(directory)) + _NAME_ROOM <= SUN_PATH_MAX
+
+
+def _usable_runtime_dir(path: str) -> bool:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid()
+            and not st.st_mode & 0o077 and os.access(path, os.W_OK | os.X_OK))
+
+
+def private_root() -> tuple[str, str]:
+    """``(directory, where from)``: the per-user directory under which the unix sockets of
+    default runs live (nothing is created here; see :func:`ensure_private_dir`).
+
+    ``$XDG_RUNTIME_DIR/teleop`` when ``XDG_RUNTIME_DIR`` is set, absolute, a directory of
+    this user without group/other access (what systemd-logind provides); otherwise
+    ``<tmp>/teleop-<uid>`` with ``<tmp>`` = ``tempfile.gettempdir()``; ``/tmp/teleop-<uid>``
+    if that is too long for unix socket paths.
+    """
+    uid = os.getuid()
+    xdg = os.environ.get("XDG_RUNTIME_DIR", "")
+    if xdg and os.path.isabs(xdg) and _usable_runtime_dir(xdg):
+        root = os.path.join(xdg, PRIVATE_SUBDIR)
+        if _fits(os.path.join(root, "h-" + "0" * 16)):
+            return root, "XDG_RUNTIME_DIR"
+    root = os.path.join(os.path.abspath(tempfile.gettempdir()), f"teleop-{uid}")
+    if _fits(os.path.join(root, "h-" + "0" * 16)):
+        return root, "temp dir (XDG_RUNTIME_DIR not set or not usable)"
+    return f"/tmp/teleop-{uid}", "/tmp (the temp dir's path is too long for unix sockets)"
+
+
+def socket_dir_info(run_id: str) -> dict:
+    """Where run ``run_id``'s default unix sockets go, and why: ``{"dir", "root",
+    "root_from", "shortened", "note"}``.  ``dir`` is ``<private root>/<run_id>``, or
+    ``<private root>/h-<16 hex of blake2b(run_id)>`` when the run id is not a plain file
+    name or the path would not fit the 108-byte ``sun_path`` (``shortened``; ``note`` then
+    says so, for the logs)."""
+    run_id = str(run_id)
+    root, src = private_root()
+    d = os.path.join(root, run_id)
+    note = ""
+    shortened = False
+    if not _SAFE_RUN.fullmatch(run_id) or not _fits(d):
+        shortened = True
+        short = os.path.join(root, "h-" + _h(run_id))
+        why = ("not a plain file name" if not _SAFE_RUN.fullmatch(run_id)
+               else f"{d}/<name>.sock would exceed the {SUN_PATH_MAX}-byte unix socket path limit")
+        note = f"run id {run_id!r}: socket directory shortened to {short} ({why})"
+        d = short
+    return {"dir": d, "root": root, "root_from": src, "shortened": shortened, "note": note}
+
+
+def socket_dir(run_id: str) -> str:
+    """The private directory of run ``run_id``'s default unix sockets (see :func:`socket_dir_info`)."""
+    return socket_dir_info(run_id)["dir"]
+
+
+def _socket_name(name: str) -> str:
+    return f"{name}.sock" if _SAFE_NAME.fullmatch(name) else f"n-{_h(name, n=12)}.sock"
+
+
+def _private_problem(path: str, st: os.stat_result) -> str:
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symbolic link"
+    if not stat.S_ISDIR(st.st_mode):
+        return "is not a directory"
+    if st.st_uid != os.getuid():
+        return f"is owned by uid {st.st_uid}, not by this user (uid {os.getuid()})"
+    if st.st_mode & 0o077:
+        return f"is accessible by group/others (mode {stat.S_IMODE(st.st_mode):o})"
+    return ""
+
+
+def check_private_dir(path: str | os.PathLike) -> None:
+    """Raise PermissionError unless ``path`` is a real directory (not a symlink) of this
+    user with no access for group or others (mode 0700 or stricter)."""
+    path = os.fspath(path)
+    st = os.lstat(path)
+    problem = _private_problem(path, st)
+    if problem:
+        raise PermissionError(f"socket directory {path} {problem}; refusing to use it "
+                              f"(remove it, or set XDG_RUNTIME_DIR to a private directory)")
+
+
+def ensure_private_dir(path: str | os.PathLike) -> str:
+    """Create the socket directory ``path`` and its parent (the private root) with mode 0700
+    if missing, and check both (:func:`check_private_dir`): a directory someone else made,
+    a symlink or a directory open to group/others is refused, never used or changed.
+    Safe when several processes of a run call it at once.  Returns ``path``."""
+    path = os.path.abspath(os.fspath(path))
+    for d in (os.path.dirname(path), path):
+        try:
+            os.mkdir(d, 0o700)
+        except FileExistsError:
+            pass
+        else:
+            st = os.lstat(d)                    # ours, just made: undo a restrictive umask
+            if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid():
+                os.chmod(d, 0o700)
+        check_private_dir(d)
+    return path
+
+
+def _managed_dir(path: str) -> bool:
+    """True if ``path`` is a socket directory directly under this user's private root."""
+    root, _ = private_root()
+    return os.path.dirname(os.path.abspath(path)) == root
 
 
 def default_endpoint(
@@ -190,15 +333,18 @@ def default_endpoint(
 ) -> str:
     """The endpoint process ``name`` of run ``run_id`` listens on.
 
-    ``transport="unixsock"`` (default): ``unixsock-stream/<dir>/teleop-<run_id>-<name>.sock``
-    with ``<dir>`` the run directory, or the temp directory (``/tmp``) when
-    ``run_dir_or_tmp`` is None; the run id is in the name either way, so a shared directory
-    is safe.  If that path does not fit ``sun_path`` (107 bytes) a short,
-    deterministic ``<tmp>/tz-<hash>.sock`` is used instead, so every process computes the
-    same path.  ``transport="tcp"``: ``tcp/127.0.0.1:<port>``; without ``port`` one is
-    derived deterministically from (run_id, name) in [20000, 30000).  ``transport="tls"``:
-    the same address as ``tcp`` with the ``tls/`` protocol (for :mod:`common.security`'s
-    TLS mode; Zenoh has no TLS over unix sockets).
+    ``transport="unixsock"`` (default) and ``run_dir_or_tmp`` None:
+    ``unixsock-stream/<socket_dir(run_id)>/<name>.sock`` - a directory private to this OS
+    user (mode 0700, see :func:`private_root`, :func:`socket_dir_info`; :class:`Bus` creates
+    and checks it before listening).  Every process of the run derives the same path from
+    the run id alone.  With a directory ``D``: ``D/teleop-<run_id>-<name>.sock``, the
+    caller's directory as given (its permissions are the caller's business); when that does
+    not fit ``sun_path`` (107 bytes), ``<private root>/h-<hash>/<name>.sock`` instead.
+    ``transport="tcp"``: ``tcp/127.0.0.1:<port>``; without ``port`` one is derived
+    deterministically from (run_id, name) in [20000, 30000).  Loopback TCP is reachable by
+    every local user (docs/security.md).  ``transport="tls"``: the same address as ``tcp``
+    with the ``tls/`` protocol (for :mod:`common.security`'s TLS mode; Zenoh has no TLS over
+    unix sockets).
     """
     run_id = str(run_id)
     if transport in ("tcp", "tls"):
@@ -209,15 +355,14 @@ def default_endpoint(
         return ep if transport == "tcp" else "tls/" + ep.split("/", 1)[1]
     if transport != "unixsock":
         raise ValueError(f"unknown transport {transport!r} (use 'unixsock', 'tcp' or 'tls')")
+    if not run_dir_or_tmp:
+        return f"unixsock-stream/{os.path.join(socket_dir(run_id), _socket_name(name))}"
     safe_run, safe_name = _SAFE.sub("_", run_id), _SAFE.sub("_", name)
-    base = os.fspath(run_dir_or_tmp) if run_dir_or_tmp else tempfile.gettempdir()
-    base = os.path.abspath(base)
+    base = os.path.abspath(os.fspath(run_dir_or_tmp))
     path = os.path.join(base, f"teleop-{safe_run}-{safe_name}.sock")
     if len(os.fsencode(path)) > SUN_PATH_MAX:
-        digest = hashlib.sha1(f"{base}\0{run_id}\0{name}".encode()).hexdigest()[:16]
-        path = os.path.join(tempfile.gettempdir(), f"tz-{digest}.sock")
-        if len(os.fsencode(path)) > SUN_PATH_MAX:
-            path = f"/tmp/tz-{digest}.sock"
+        root, _ = private_root()
+        path = os.path.join(root, "h-" + _h(base, run_id), _socket_name(name))
     return f"unixsock-stream/{path}"
 
 
@@ -230,6 +375,32 @@ def mesh_endpoints(
 ) -> dict[str, str]:
     """``{name: endpoint}`` for a full mesh of processes (see :func:`default_endpoint`)."""
     return {n: default_endpoint(run_dir_or_tmp, run_id, n, transport=transport) for n in names}
+
+
+def run_endpoints(run_id: str, names: Iterable[str], *, transport: str = "unixsock",
+                  secure: str | None = None, overrides: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The listen endpoints of a run's processes as ``teleop start`` and the processes
+    derive them: :func:`mesh_endpoints` with ``transport`` (``"tls"`` when ``secure`` is
+    ``"tls"``), then ``overrides`` (``--endpoint NAME=EP``)."""
+    eps = mesh_endpoints(None, run_id, names, transport="tls" if secure == "tls" else transport)
+    eps.update(overrides or {})
+    return eps
+
+
+def _probe_socket(path: str) -> str:
+    """``"live"`` (something accepts), ``"stale"`` (refused / gone) or ``"unknown"``."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.settimeout(0.2)
+        probe.connect(path)
+    except (ConnectionRefusedError, FileNotFoundError):
+        return "stale"
+    except OSError:
+        return "unknown"
+    else:
+        return "live"
+    finally:
+        probe.close()
 
 
 def remove_stale_socket(endpoint: str) -> bool:
@@ -248,23 +419,191 @@ def remove_stale_socket(endpoint: str) -> bool:
         return False
     if not stat.S_ISSOCK(st.st_mode):
         raise FileExistsError(f"endpoint {endpoint!r}: {path} exists and is not a socket")
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    try:
-        probe.settimeout(0.2)
-        probe.connect(path)
-    except (ConnectionRefusedError, FileNotFoundError):
-        pass  # nobody listening: stale
-    except OSError:
-        pass  # e.g. timeout on a wedged listener; treat as stale like zenoh would fail anyway
-    else:
+    if _probe_socket(path) == "live":
+        # (a wedged listener - timeout - counts as stale, as Zenoh would fail on it anyway)
         raise RuntimeError(f"endpoint {endpoint!r} is in use by a live listener")
-    finally:
-        probe.close()
     try:
         os.unlink(path)
     except FileNotFoundError:
         return False
     return True
+
+
+def _clear_socket_dir(d: str, *, strict: bool) -> list[str]:
+    """Remove the sockets nobody listens on in ``d`` and their Zenoh ``.lock`` files, then
+    ``d`` itself if empty; return what is left.  ``strict``: a socket whose state cannot be
+    told (e.g. a stopped listener's full backlog) is kept."""
+    check_private_dir(d)
+    left = []
+    names = sorted(os.listdir(d))
+    live = set()
+    for n in names:
+        p = os.path.join(d, n)
+        try:
+            st = os.lstat(p)
+        except FileNotFoundError:
+            continue
+        if stat.S_ISSOCK(st.st_mode):
+            state = _probe_socket(p)
+            if state == "live" or (strict and state == "unknown"):
+                live.add(n)
+                left.append(p)
+                continue
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+    for n in names:
+        p = os.path.join(d, n)
+        if n.endswith(".sock.lock") and n[: -len(".lock")] not in live:
+            try:
+                if stat.S_ISREG(os.lstat(p).st_mode):
+                    os.unlink(p)
+                    continue
+            except FileNotFoundError:
+                continue
+        if os.path.lexists(p) and p not in left:
+            left.append(p)
+    if not left:
+        try:
+            os.rmdir(d)
+        except FileNotFoundError:
+            pass
+        except OSError:
+            left = [os.path.join(d, n) for n in os.listdir(d)]
+    return left
+
+
+def remove_socket_dir(run_id: str) -> list[str]:
+    """After a run: remove run ``run_id``'s private socket directory - every socket in it
+    that nobody listens on, Zenoh's ``.lock`` files, then the directory.  Returns the paths
+    left (a live listener's socket, files that are not ours to delete); [] when it is gone
+    or never existed.  Raises PermissionError if the directory is not a private one of this
+    user (it is then not touched)."""
+    d = socket_dir(run_id)
+    if not os.path.lexists(d):
+        return []
+    return _clear_socket_dir(d, strict=False)
+
+
+def sweep_stale_socket_dirs(min_age_s: float = 600.0) -> list[str]:
+    """Remove the socket directories of dead runs under this user's private root (left
+    when a whole run was SIGKILLed): directories untouched for ``min_age_s`` in which no
+    socket accepts connections.  Returns the directories removed.  Never raises."""
+    root, _ = private_root()
+    removed = []
+    try:
+        check_private_dir(root)
+        entries = os.listdir(root)
+    except OSError:
+        return removed
+    now = time.time()
+    for n in entries:
+        d = os.path.join(root, n)
+        try:
+            st = os.lstat(d)
+            if _private_problem(d, st):
+                continue
+            newest = max([st.st_mtime] + [os.lstat(os.path.join(d, f)).st_mtime for f in os.listdir(d)])
+            if now - newest < min_age_s:
+                continue
+            if not _clear_socket_dir(d, strict=True):
+                removed.append(d)
+        except OSError:
+            continue
+    return removed
+
+
+# --------------------------------------------------------------------------- endpoints.json
+
+ENDPOINTS_FILE = "endpoints.json"
+ENDPOINTS_VERSION = 1
+
+
+def endpoints_document(run_id: str, endpoints: Mapping[str, str], *, transport: str = "unixsock",
+                       secure: str | None = None,
+                       connects_to: Mapping[str, Sequence[str]] | None = None) -> dict:
+    """The content of a run's ``endpoints.json`` (docs/wire.md): per process its Zenoh
+    listen endpoints and the processes it connects to, the key prefix, the transport, the
+    security mode and the socket directory."""
+    run_id = str(run_id)
+    names = list(endpoints)
+    if connects_to is None:
+        if secure == "usrpwd":
+            from .security import connect_to as _ct
+            targets = {n: _ct(n, "usrpwd") for n in names}
+            connects_to = {n: [p for p in (names if t is None else t) if p in names and p != n]
+                           for n, t in targets.items()}
+        else:
+            connects_to = {n: [p for p in names if p != n] for n in names}
+    info = socket_dir_info(run_id)
+    unix = any(_split_endpoint(e)[0] == "unixsock-stream" for e in endpoints.values())
+    return {
+        "version": ENDPOINTS_VERSION,
+        "run_id": run_id,
+        "key_prefix": f"{KEY_ROOT}/{run_id}",
+        "transport": "tls" if secure == "tls" else transport,
+        "secure": secure or None,
+        "socket_dir": info["dir"] if unix else None,
+        "socket_dir_note": info["note"] if unix and info["note"] else None,
+        "processes": {n: {"listen": [endpoints[n]], "connects_to": list(connects_to.get(n, []))}
+                      for n in names},
+    }
+
+
+def _same_run(a: Mapping, b: Mapping) -> bool:
+    keys = ("version", "run_id", "key_prefix", "transport", "secure", "processes")
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+def write_endpoints_file(run_dir: str | os.PathLike, doc: Mapping, *, writer: str = "") -> bool:
+    """Write ``<run_dir>/endpoints.json`` atomically (a temporary file renamed over it:
+    readers never see a partial file) unless it already describes the same run and
+    endpoints.  Returns True if written.  Processes that start at once all compute the
+    same document, so a concurrent rewrite replaces it by identical content."""
+    run_dir = os.fspath(run_dir)
+    path = os.path.join(run_dir, ENDPOINTS_FILE)
+    try:
+        with open(path) as f:
+            if _same_run(json.load(f), doc):
+                return False
+    except (OSError, ValueError):
+        pass
+    out = dict(doc)
+    if writer:
+        out["written_by"] = writer
+    tmp = os.path.join(run_dir, f".{ENDPOINTS_FILE}.{os.getpid()}.{secrets.token_hex(4)}")
+    with open(tmp, "w") as f:
+        json.dump(out, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+    return True
+
+
+def read_endpoints_file(path: str | os.PathLike, *, allow_remote: bool = False) -> dict:
+    """``endpoints.json`` of a run (``path``: the file or the run directory), checked: its
+    version, a run id, and endpoints that stay on this machine (unless ``allow_remote``).
+    FileNotFoundError says which file is missing; ValueError what is wrong in it."""
+    path = os.fspath(path)
+    if os.path.isdir(path) or not path.endswith(".json"):
+        path = os.path.join(path, ENDPOINTS_FILE)
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} does not exist (it is written by `teleop start` and by "
+                                f"each process before it listens)") from None
+    except ValueError as e:
+        raise ValueError(f"{path} is not JSON: {e}") from None
+    if not isinstance(doc, dict) or doc.get("version") != ENDPOINTS_VERSION:
+        raise ValueError(f"{path}: unknown endpoints.json version "
+                         f"{doc.get('version') if isinstance(doc, dict) else '?'}")
+    if not isinstance(doc.get("run_id"), str) or not isinstance(doc.get("processes"), dict):
+        raise ValueError(f"{path}: no run_id or processes")
+    for name, p in doc["processes"].items():
+        for ep in p.get("listen", []):
+            validate_endpoint(ep, allow_remote=allow_remote)
+    return doc
 
 
 # --------------------------------------------------------------------------- configuration
@@ -279,6 +618,7 @@ def config_dict(
     lowlatency: bool = True,
     lease_ms: int | None = None,
     security: Mapping | None = None,
+    retry_max_ms: int = 1000,
 ) -> dict:
     """The configuration :func:`zenoh_config` loads, as a plain dict.
 
@@ -292,6 +632,8 @@ def config_dict(
     result then holds a password: record :func:`redact` of it, never the dict itself.
     With TLS settings in ``security`` every endpoint must be ``tls/`` (a non-TLS link
     carries no certificate name, so the access control would deny everything on it).
+    ``retry_max_ms``: the longest pause between two attempts to reach a ``connect``
+    endpoint that is not listening yet (100 ms at first, doubling up to this).
     """
     if isinstance(endpoints, str):
         endpoints = [endpoints]
@@ -319,7 +661,8 @@ def config_dict(
         "connect": {
             "endpoints": connect_eps,
             # default retry starts at 1 s and backs off to 4 s: too slow for mesh start-up
-            "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2},
+            "retry": {"period_init_ms": min(100, int(retry_max_ms)),
+                      "period_max_ms": int(retry_max_ms), "period_increase_factor": 2},
         },
         "transport": {"unicast": unicast},
     }
@@ -571,6 +914,7 @@ class Bus:
         lowlatency: bool = True,
         lease_ms: int | None = None,
         security: Mapping | None = None,
+        retry_max_ms: int = 1000,
     ):
         run_id = str(run_id)
         _check_chunks("run_id", run_id)
@@ -579,11 +923,19 @@ class Bus:
         self.run_id = run_id
         self.prefix = f"{KEY_ROOT}/{run_id}"
         full = config_dict(role, endpoints, connect=connect, allow_remote=allow_remote,
-                           lowlatency=lowlatency, lease_ms=lease_ms, security=security)
+                           lowlatency=lowlatency, lease_ms=lease_ms, security=security,
+                           retry_max_ms=retry_max_ms)
         #: the configuration without secrets (:func:`redact`); safe to log or record
         self.config = redact(full) if security else full
         self.secure = bool(security)
+        self._closed = True
+        #: private socket directories this Bus listens in (removed at close when empty)
+        self._own_dirs: list[str] = []
         for ep in full["listen"]["endpoints"]:
+            proto, path = _split_endpoint(ep)
+            if proto == "unixsock-stream" and _managed_dir(os.path.dirname(path)):
+                ensure_private_dir(os.path.dirname(path))
+                self._own_dirs.append(os.path.dirname(path))
             remove_stale_socket(ep)
         self._session = zenoh.open(zenoh.Config.from_json5(json.dumps(full)))
         del full
@@ -723,6 +1075,11 @@ class Bus:
             self._session.close()
         except Exception:
             pass
+        for d in self._own_dirs:      # the last process of the run removes the directory
+            try:
+                os.rmdir(d)
+            except OSError:
+                pass
 
     @property
     def closed(self) -> bool:

@@ -122,12 +122,14 @@ def test_default_endpoint_shapes(short_tmp):
     ep = default_endpoint(short_tmp, "run1")
     assert ep == f"unixsock-stream/{short_tmp}/teleop-run1-plant.sock"
     assert default_endpoint(short_tmp, "run2") != ep
-    assert default_endpoint(None, "run1", "slave").startswith("unixsock-stream/")
-    assert "run1" in default_endpoint(None, "run1", "slave")
+    # no directory: the run's private socket directory (tests/test_private_run.py)
+    assert default_endpoint(None, "run1", "slave") == f"unixsock-stream/{tp.socket_dir('run1')}/slave.sock"
+    assert os.path.dirname(tp.socket_dir("run1")) == tp.private_root()[0]
     long_dir = "/tmp/" + "d" * 150
     ep2 = default_endpoint(long_dir, "run1", "plant")
     path = ep2.split("/", 1)[1]
     assert len(path.encode()) <= tp.SUN_PATH_MAX
+    assert os.path.dirname(os.path.dirname(path)) == tp.private_root()[0]   # private, not /tmp
     assert ep2 == default_endpoint(long_dir, "run1", "plant")  # deterministic
     assert ep2 != default_endpoint(long_dir, "run2", "plant")
     tcp = default_endpoint(None, "run1", transport="tcp", port=7447)
@@ -169,6 +171,75 @@ def test_bus_listens_over_stale_socket(short_tmp):
         assert b.wait_matching("x", 5.0)
         with pytest.raises(RuntimeError):  # the live listener is not removed
             tp.remove_stale_socket(ep)
+
+
+def test_bus_makes_and_removes_the_private_socket_dir(monkeypatch):
+    import shutil
+    import stat
+    import tempfile
+    xdg = tempfile.mkdtemp(prefix="xdg-", dir="/tmp")
+    monkeypatch.setenv("XDG_RUNTIME_DIR", xdg)
+    try:
+        run = _run_id("pd")
+        eps = tp.mesh_endpoints(None, run, ["a", "b"])
+        d = tp.socket_dir(run)
+        assert d.startswith(xdg) and not os.path.exists(d)
+        a = Bus.mesh(run, "a", ["a", "b"], endpoints=eps)
+        b = Bus.mesh(run, "b", ["a", "b"], endpoints=eps)
+        try:
+            st = os.lstat(d)
+            assert stat.S_IMODE(st.st_mode) == 0o700 and st.st_uid == os.getuid()
+            assert sorted(f for f in os.listdir(d) if f.endswith(".sock")) == ["a.sock", "b.sock"]
+            sub = b.subscriber("x")
+            assert a.wait_matching("x", 10.0)
+            a.publisher("x")(b"hello")
+            assert sub.recv(5.0) == b"hello"
+            a.close()
+            assert os.path.isdir(d)            # b still listens there
+        finally:
+            a.close()
+            b.close()
+        assert not os.path.exists(d)           # the last one out removes it
+    finally:
+        shutil.rmtree(xdg, ignore_errors=True)
+
+
+def test_endpoints_file_round_trip(tmp_path):
+    run = _run_id("ej")
+    names = ["plant", "slave", "master"]
+    eps = tp.run_endpoints(run, names)
+    doc = tp.endpoints_document(run, eps)
+    assert tp.write_endpoints_file(tmp_path, doc, writer="test") is True
+    got = tp.read_endpoints_file(tmp_path)
+    assert got["written_by"] == "test" and got["key_prefix"] == f"teleop/{run}"
+    assert {n: p["listen"] for n, p in got["processes"].items()} == {n: [e] for n, e in eps.items()}
+    assert got["processes"]["plant"]["connects_to"] == ["slave", "master"]
+    assert got["socket_dir"] == tp.socket_dir(run)
+    # the same run again: left alone; another transport: replaced (atomically)
+    assert tp.write_endpoints_file(tmp_path, doc, writer="plant") is False
+    tcp = tp.endpoints_document(run, tp.run_endpoints(run, names, transport="tcp"), transport="tcp")
+    assert tp.write_endpoints_file(tmp_path, tcp) is True
+    got = tp.read_endpoints_file(tmp_path / tp.ENDPOINTS_FILE)
+    assert got["transport"] == "tcp" and got["socket_dir"] is None
+    assert [f for f in os.listdir(tmp_path)] == [tp.ENDPOINTS_FILE]        # no temporary left
+    # secure user/password: the plant only accepts
+    sec = tp.endpoints_document(run, eps, secure="usrpwd")
+    assert sec["processes"]["plant"]["connects_to"] == [] and sec["secure"] == "usrpwd"
+    assert tp.run_endpoints(run, names, secure="tls")["plant"].startswith("tls/127.0.0.1:")
+    # a remote endpoint is refused when read back
+    bad = dict(doc, processes={"plant": {"listen": ["tcp/10.1.2.3:7447"], "connects_to": []}})
+    tp.write_endpoints_file(tmp_path, bad)
+    with pytest.raises(ValueError, match="10.1.2.3"):
+        tp.read_endpoints_file(tmp_path)
+    assert tp.read_endpoints_file(tmp_path, allow_remote=True)["processes"]["plant"]
+    with pytest.raises(FileNotFoundError, match="endpoints.json"):
+        tp.read_endpoints_file(tmp_path / "nowhere")
+
+
+def test_retry_period_is_configurable():
+    cfg = tp.config_dict("connect", ["tcp/127.0.0.1:7447"], retry_max_ms=100)
+    assert cfg["connect"]["retry"] == {"period_init_ms": 100, "period_max_ms": 100, "period_increase_factor": 2}
+    assert tp.config_dict("connect", ["tcp/127.0.0.1:7447"])["connect"]["retry"]["period_max_ms"] == 1000
 
 
 def test_key_namespacing():
