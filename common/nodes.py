@@ -61,6 +61,11 @@ class Node:
                 if not self.fault:
                     self.fault = f"non-finite {link} at tick {k}: {self.name} stopped sending it"
         return outs
+    def in_safe_state(self) -> bool:
+        """True while the node is in its safe state (brake / hold, freeze or stop / no
+        force rendered): a survivor of a lost peer stops once it has been there a few ticks."""
+        return False
+
     inputs: tuple[InputSpec, ...]
     outputs: tuple[str, ...]
     first: int
@@ -83,8 +88,8 @@ def _mc_values(mc):
     return mc.x_m + mc.xd_m + (mc.lambda_sd,)
 
 
-def _fb_values(fb):
-    return (fb.lambda_hat,) + fb.jhat + fb.x_s + fb.xd_s
+def _fb_values(fb, safe: float = 0.0):
+    return (fb.lambda_hat,) + fb.jhat + fb.x_s + fb.xd_s + (safe,)
 
 
 class PlantNode(Node):
@@ -110,6 +115,9 @@ class PlantNode(Node):
 
     def rearm(self):
         self.safe = False
+
+    def in_safe_state(self):
+        return self.safe
 
     def tick(self, k, inputs, ages):
         row = None
@@ -167,6 +175,9 @@ class SlaveNode(Node):
     def rearm(self):
         self.stopped = ""
 
+    def in_safe_state(self):
+        return self.hold is not None or self.frozen_since >= 0 or bool(self.stopped)
+
     def tick(self, k, inputs, ages):
         sf = self.sf
         m = inputs["master_command"]
@@ -184,6 +195,7 @@ class SlaveNode(Node):
             if self.frozen_since < 0:
                 self.frozen_since = k
             fbv, diag = self._last
+            fbv = fbv[:-1] + (1.0,)          # the same values, flagged: the master stops rendering
             status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
                       1.0 if self.stopped else 0.0, float(age_q), float(age_m), 1.0)
             return {"slave_feedback": fbv}, (k, k * self.dt) + diag + status
@@ -252,11 +264,18 @@ class MasterNode(Node):
             fb = self._FB(f[0], (f[1], f[2]), (f[3], f[4]), (f[5], f[6]))
             age = ages["slave_feedback"]
             tmo = self.tmo
-            render = not (tmo and age >= tmo)       # no feedback: stop rendering force
+            # no feedback, or the slave in its safe state: stop rendering force
+            render = not (tmo and age >= tmo) and not f[7] > 0.5
             self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
+            self.rendering = render
             row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
         out = {"master_command": _mc_values(self.m.output(self.state, k))} if k < self.N else {}
         return self.guard(k, out), row
+
+    rendering = True
+
+    def in_safe_state(self):
+        return not self.rendering
 
     def columns(self):
         return self.m.diag_columns() + ["master_feedback_lost", "age_slave_feedback_ticks"]

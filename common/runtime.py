@@ -45,6 +45,7 @@ HOST_STALL_MS = 3.0
 STALL_WAIT_NS = 3_000_000      # how long a late process waits for its peers' stall reports
 MAX_EVENTS = 1000
 RING_ROWS_MAX = 65536
+SAFE_HOLD_TICKS = 5            # a survivor stops after this many ticks in its safe state
 MAX_PAUSE_TICKS = 1000         # a longer host stall is not paused: the run ends (host_stall)
 
 
@@ -475,6 +476,8 @@ class ProcessRunner:
         grace = 5 + max(sf.plant_command_timeout_ticks, sf.slave_master_timeout_ticks,
                         sf.slave_state_timeout_ticks, sf.master_feedback_timeout_ticks)
         degraded_from = None
+        dead_at: frozenset = frozenset()
+        safe_ticks = 0          # ticks spent in the safe state since a peer was lost
         timer = PeriodicTimer(self.period_ns, epoch + int(self.phase * self.period_ns))
         if realtime:
             per = self.period_ns
@@ -526,16 +529,27 @@ class ProcessRunner:
                              f"watchdogs -> safe state), then stopping")
                 if degraded_from is not None and node.fault and k - degraded_from >= grace:
                     raise RunError(node.fault)
-                if watch.dead and degraded_from is None:
-                    degraded_from = k
-                    self.peer_gone = {"peers": sorted(watch.dead), "tick": k, "monotonic_ns": monotonic_ns()}
+                if watch.dead and (degraded_from is None or not watch.dead <= dead_at):
+                    # a peer lost: ``grace`` ticks from now - again when a further peer goes
+                    # (the survivor of a chain of exits still gets its watchdogs' time)
+                    first_loss = degraded_from is None
+                    degraded_from, dead_at = k, watch.dead
+                    if first_loss:
+                        self.peer_gone = {"peers": sorted(watch.dead), "tick": k,
+                                          "monotonic_ns": monotonic_ns()}
                     self._event("peer_gone", k, cause=f"peer(s) {', '.join(sorted(watch.dead))} gone "
                                                       f"(Zenoh session closed)")
                     self.log(f"{node.name}: peer(s) {sorted(watch.dead)} gone at tick {k}; "
                              f"running {grace} more ticks on the last inputs (watchdogs -> safe state)")
-                if degraded_from is not None and k - degraded_from >= grace:
+                if degraded_from is not None and node.in_safe_state():
+                    safe_ticks += 1
+                if degraded_from is not None and (k - degraded_from >= grace or safe_ticks > SAFE_HOLD_TICKS):
+                    if node.fault:
+                        raise RunError(node.fault)
                     raise RunError(f"peer(s) {sorted(watch.dead)} gone (Zenoh session closed) at tick "
-                                   f"{degraded_from}; {node.name} stopped after {grace} ticks in its safe state")
+                                   f"{self.peer_gone['tick'] if self.peer_gone else degraded_from}; "
+                                   f"{node.name} stopped in its safe state"
+                                   + ("" if node.in_safe_state() else f" (not reached in {grace} ticks)"))
                 t0 = pc()
                 ages = {}
                 inputs = {}
@@ -594,6 +608,12 @@ class ProcessRunner:
             # the loop is over: the wrap-up (records, summary, rerun export) must not run at
             # real-time priority while the peers may still be ticking on these two cores
             drop_rt()
+            # "alive" means ticking: the peers learn at once that this process stopped, not
+            # after its wrap-up (records, summary, rerun export) when the session closes
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()

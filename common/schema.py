@@ -62,7 +62,9 @@ MASTER_COMMAND = _mt(3, "master_command", [("x_m_m_0", 100.0), ("x_m_m_1", 100.0
 SLAVE_FEEDBACK = _mt(4, "slave_feedback", [("lambda_hat_n", 1e6), ("jhat_0", 1.0 + 1e-9),
                                            ("jhat_1", 1.0 + 1e-9), ("x_s_m_0", 100.0),
                                            ("x_s_m_1", 100.0), ("xd_s_m_s_0", 1e3),
-                                           ("xd_s_m_s_1", 1e3)])
+                                           ("xd_s_m_s_1", 1e3), ("slave_safe", 1.0)])
+# slave_safe: 1.0 while the slave is frozen in its safe state (plant braked, joint state lost,
+# protective stop): the values are its last ones, and the master stops rendering force
 GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_rad_s_0", 1e5),
                                        ("qd_rad_s_1", 1e5), ("lambda_s_n", 1e7), ("phi_m", 1e3),
                                        ("contact", 1.0)])

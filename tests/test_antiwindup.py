@@ -45,7 +45,10 @@ def test_single_tick_freeze_on_the_plant_flag_and_resume():
     assert "joint_command" in outs
     st = n.state
     outs1, row1 = n.tick(1, {"joint_state": tuple(q0) + (1.0,), "master_command": mc}, ok)
-    assert "joint_command" not in outs1 and outs1["slave_feedback"] == outs["slave_feedback"]
+    assert "joint_command" not in outs1
+    # the last feedback repeated, flagged slave_safe (the master stops rendering on it)
+    assert outs1["slave_feedback"][:-1] == outs["slave_feedback"][:-1]
+    assert outs["slave_feedback"][-1] == 0.0 and outs1["slave_feedback"][-1] == 1.0
     assert n.state is st and row1[-1] == 1.0 and n.frozen_since == 1
     outs2, row2 = n.tick(2, {"joint_state": tuple(q0) + (0.0,), "master_command": mc}, ok)
     assert "joint_command" in outs2 and n.state is not st and row2[-1] == 0.0
@@ -64,3 +67,19 @@ def test_diverging_slave_freezes_after_its_protective_stop(tmp_path):
     assert not info.get("faults")
     for c, v in a.items():
         assert np.all(np.isfinite(v)), c
+
+
+def test_master_stops_rendering_on_the_slave_safe_flag():
+    """One master tick with fresh feedback flagged slave_safe: force rendering stops (its
+    record flag set) exactly as when the feedback is lost; unflagged, it renders."""
+    from common.nodes import MasterNode
+    s = build(config.load(PAPER))
+    fb = SlaveNode(s).inputs and s.initial_messages()[3]
+    vals = (fb.lambda_hat,) + tuple(fb.jhat) + tuple(fb.x_s) + tuple(fb.xd_s)
+    rows = {}
+    for safe in (0.0, 1.0):
+        m = MasterNode(s)
+        m.tick(0, {}, {})
+        _, row = m.tick(1, {"slave_feedback": vals + (safe,)}, {"slave_feedback": 0})
+        rows[safe] = row[-2]                  # master_feedback_lost
+    assert rows == {0.0: 0.0, 1.0: 1.0}

@@ -95,15 +95,10 @@ def test_killed_process(tmp_path, victim, mode):
         a = to_arrays(read_table(run / f"record_{n}.arrows")[0])
         last[n] = a[col][-1]
         assert d["safe_states"][n]["flags"][col] == last[n]
+    # every survivor, also the last of a chain of exits (the runtime restarts a survivor's
+    # grace when a further peer goes, so its own watchdog gets its time)
     for n, col in END_FLAGS[victim].items():
-        if n != CASCADE.get(victim):
-            assert last[n] == 1.0, (n, col, d)
-    if victim in CASCADE and last[CASCADE[victim]] != 1.0:
-        # the runtime's grace counts from a survivor's first lost peer: the other survivor
-        # exits (its own grace) about when this one does, so this one's watchdog never fires
-        assert not row["safe_state_reached"] and d["unsafe_survivors"], d
-        pytest.xfail(f"{CASCADE[victim]} stops before its own safe state after {victim} is killed "
-                     "(common/runtime.py grace is not restarted when a second peer goes)")
+        assert last[n] == 1.0, (n, col, d)
     assert row["safe_state_reached"], d
 
 
