@@ -2,8 +2,9 @@
 with one run id, show live progress, stop everything at the end or on Ctrl-C, report.
 
 Only this command's own children are ever signalled, by process group (each child is
-started in a new session).  Exit status: 0 when all three completed; otherwise non-zero
-with the name of the process that failed first.
+started in a new session).  Exit status: the run's verdict (``common.verdict``: 0 ok,
+3 fault, 4 safety_stop, 5 degraded, 6 host_stall, 130 interrupted; 2 bad input), and the
+name of the process that failed first.
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
         c += ["--ticks", str(args.ticks)]
     if args.viewer:
         c += ["--viewer"]
+    c += ["--rt", getattr(args, "rt", "auto"), "--host-stall", getattr(args, "host_stall", "pause")]
     if args.sched_fifo:
         c += ["--sched-fifo", str(args.sched_fifo)]
     if getattr(args, "secure", None):
@@ -178,6 +180,18 @@ def main(args) -> int:
             print(f"start: cannot start the rerun viewer: {e}", file=sys.stderr)
     print(f"run {run_id} ({args.mode}) -> {out}", flush=True)
     _publish_endpoints(run_id, args, out)
+    if args.mode == "realtime":
+        from .rtclock import RT_PRIORITY, rt_permission
+        ok, why = rt_permission()
+        rt = getattr(args, "rt", "auto")
+        if rt == "off":
+            print("real-time scheduling off (--rt off): default policy, expect more jitter", flush=True)
+        elif ok:
+            print(f"real-time scheduling: SCHED_FIFO ({', '.join(f'{n} {p}' for n, p in RT_PRIORITY.items())}"
+                  f"{'' if not args.sched_fifo else f'; all at {args.sched_fifo}'}), mlockall ({why})", flush=True)
+        elif rt == "auto":
+            print(f"WARNING: real-time scheduling unavailable ({why}); running with the default "
+                  "policy: expect more jitter", flush=True)
     interrupted = False
     failed = None
     bus = sub = None
@@ -261,20 +275,27 @@ def main(args) -> int:
     if getattr(args, "secure", None):
         import shutil
         shutil.rmtree(out / "secrets", ignore_errors=True)      # per-run credentials: done
-    write_run_summary(out, args.mode)
+    # a second Ctrl-C must not cost the report: it is short, and it is what says what happened
+    old_int = signal.signal(signal.SIGINT, lambda *_: print(
+        "\n(writing the report; it takes a few seconds)", file=sys.stderr, flush=True))
     try:
+        write_run_summary(out, args.mode, started=sorted(procs), interrupted=interrupted)
         from . import report
         m = report.report(out, figs=not args.no_figures)
         from .cli import _print_metrics
         _print_metrics(m)
         print(f"metrics: {out / 'metrics.json'}   figures: {out / 'figures'}")
+        # the exit status is the verdict's (common.verdict: 0 only for ok)
+        rc = m["exit_status"] if not (skip and m["verdict"] == "fault" and rc == 0) else rc
     except Exception as e:
         print(f"start: no report: {e}", file=sys.stderr)
         rc = rc or 1
+    finally:
+        signal.signal(signal.SIGINT, old_int)
     return rc
 
 
-def write_run_summary(out: Path, mode: str):
+def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = False):
     """run.json for ``teleop report``: mode, wall time and the per-process timing objects,
     and the merged record (``record.arrows``) from the per-process ones."""
     metas = {}
@@ -282,7 +303,8 @@ def write_run_summary(out: Path, mode: str):
         f = out / f"meta_{p}.json"
         if f.exists():
             metas[p] = json.loads(f.read_text())
-    info = {"mode": mode, "processes": sorted(metas),
+    info = {"mode": mode, "processes": sorted(metas), "started": list(started),
+            "interrupted": bool(interrupted),
             "wall_time_s": max((m["wall_time_s"] for m in metas.values()), default=None),
             "timing": {p: m["timing"] for p, m in metas.items()},
             "errors": {p: m["error"] for p, m in metas.items() if m.get("error")},
