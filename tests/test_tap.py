@@ -337,6 +337,7 @@ def test_live_run_decoded_from_the_doc_and_by_teleop_tap(wire, procs, tmp_path):
         assert sends == sorted(sends) and sends[0] > 0, k
     js = by_key["plant/joint_state"]
     assert {d["values"]["plant_safe"] for d in js} <= {0.0, 1.0}
+    assert {d["values"]["slave_safe"] for d in by_key["slave/feedback"]} <= {0.0, 1.0}
     fb = by_key["slave/feedback"]
     assert all(abs(math.hypot(d["values"]["jhat_0"], d["values"]["jhat_1"]) - 1.0) < 1e-6 for d in fb)
 
