@@ -586,9 +586,12 @@ class ProcessRunner:
                 t2 = pc()
                 comp = t2 - t1
                 worst_late = max(worst_late, late)
-                trec.append((k, k * dt, late / 1e3, (t1 - t0) / 1e3, comp / 1e3, float(skip)) + tuple(
-                    float(ages.get(l, -1)) for l in in_links) + tuple(
-                    self.inputs[l].used_latency_us if l in ages else float("nan") for l in in_links))
+                # one timing row per record row, on the record's tick (the plant's and the
+                # master's process tick k writes record row k-1; their tick 0 only publishes)
+                if row is not None:
+                    trec.append((row[0], row[1], late / 1e3, (t1 - t0) / 1e3, comp / 1e3, float(skip))
+                                + tuple(float(ages.get(l, -1)) for l in in_links) + tuple(
+                        self.inputs[l].used_latency_us if l in ages else float("nan") for l in in_links))
                 if time.monotonic() - status_t > STATUS_EVERY_S:
                     status_t = time.monotonic()
 

@@ -527,7 +527,9 @@ def test_realtime_run_writes_timing(procs, tmp_path):
             assert all(_num(v) for v in inp["age_ticks"].values()), inp["age_ticks"]
             assert isinstance(inp["received"], int) and isinstance(inp["rejected"], dict)
         tim, complete = read_table(run / f"timing_{n}.arrows")
-        assert complete and tim.num_rows == meta["ticks"]
+        # one timing row per record row, on the same ticks
+        rec = to_arrays(read_table(run / f"record_{n}.arrows")[0])
+        assert complete and tim.num_rows == ticks and list(tim.column("tick").to_numpy()) == list(rec["tick"])
         cols = set(tim.column_names)
         assert {"lateness_us", "compute_us"} <= cols
         assert {f"age_ticks_{l}" for l in INPUTS[n]} <= cols
