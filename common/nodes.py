@@ -61,6 +61,10 @@ class Node:
                 if not self.fault:
                     self.fault = f"non-finite {link} at tick {k}: {self.name} stopped sending it"
         return outs
+    def watchdogs(self) -> dict:
+        """{input link: age in ticks at which its watchdog acts} (0: none)."""
+        return {}
+
     def in_safe_state(self) -> bool:
         """True while the node is in its safe state (brake / hold, freeze or stop / no
         force rendered): a survivor of a lost peer stops once it has been there a few ticks."""
@@ -118,6 +122,9 @@ class PlantNode(Node):
 
     def in_safe_state(self):
         return self.safe
+
+    def watchdogs(self):
+        return {} if self.safe else {"joint_command": self.sf.plant_command_timeout_ticks}
 
     def tick(self, k, inputs, ages):
         row = None
@@ -177,6 +184,10 @@ class SlaveNode(Node):
 
     def in_safe_state(self):
         return self.hold is not None or self.frozen_since >= 0 or bool(self.stopped)
+
+    def watchdogs(self):
+        return {"joint_state": self.sf.slave_state_timeout_ticks,
+                "master_command": self.sf.slave_master_timeout_ticks}
 
     def tick(self, k, inputs, ages):
         sf = self.sf
@@ -276,6 +287,9 @@ class MasterNode(Node):
 
     def in_safe_state(self):
         return not self.rendering
+
+    def watchdogs(self):
+        return {"slave_feedback": self.tmo}
 
     def columns(self):
         return self.m.diag_columns() + ["master_feedback_lost", "age_slave_feedback_ticks"]

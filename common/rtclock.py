@@ -378,7 +378,8 @@ def apply_rt(mode: str, role: str, prio: int | None = None) -> dict:
         else:
             ok, why = False, r
     if ok:
-        out["mlockall"] = lock_memory()
+        # TELEOP_MLOCK=0: no mlockall, for A/B measurements only
+        out["mlockall"] = lock_memory() if os.environ.get("TELEOP_MLOCK", "1") != "0" else "off (TELEOP_MLOCK=0)"
         if out["mlockall"] is not True and mode == "require":
             raise RtError(f"{role}: --rt require: {out['mlockall']}")
         return out

@@ -21,6 +21,7 @@ publishers are matched and sends ``hello``; the plant (leader) waits for the oth
 """
 from __future__ import annotations
 
+import collections
 import gc
 import json
 import os
@@ -43,6 +44,8 @@ STATUS_EVERY_S = 0.5
 # common interval); far below the shortest watchdog (10 ticks), above the loop's usual jitter
 HOST_STALL_MS = 3.0
 STALL_WAIT_NS = 3_000_000      # how long a late process waits for its peers' stall reports
+STEAL_LAG_NS = 30_000_000      # how long the plant re-checks a late report against steal time
+DEFER_NS = 200_000_000         # how long a watchdog trip waits to learn whether it is a host stall
 MAX_EVENTS = 1000
 RING_ROWS_MAX = 65536
 SAFE_HOLD_TICKS = 5            # a survivor stops after this many ticks in its safe state
@@ -63,6 +66,8 @@ class _Input:
         self.rx = LinkReceiver(spec.offset, spec.delay, spec.initial, model)
         self.rejected = {r: 0 for r in schema.REASONS}
         self.received = 0
+        self.last_arrival_ns = 0    # wall time of the last well-formed message (before the
+                                    # emulated channel): is the producer sending at all?
         # receive time - send time [ns] of the messages not yet used (same host clock);
         # the one a tick uses goes into the timing record (bounded memory on long runs)
         self._lat: dict[int, int] = {}
@@ -84,6 +89,7 @@ class _Input:
         except schema.DecodeError as e:
             self.rejected[e.reason] += 1
             return
+        self.last_arrival_ns = now_ns
         ref = self.k_now if self.clock_tick is None else max(self.k_now, self.clock_tick())
         if d.tick > ref + self.max_lead:
             self.rejected["future"] += 1
@@ -229,6 +235,9 @@ class ProcessRunner:
         self.events: list[dict] = []       # runtime events (host stalls, missed cycles, ...)
         self.events_dropped = 0
         self._late_reports: dict[str, tuple] = {}   # peer -> (deadline, wake [ns], steal [ms], tick)
+        self._lone: dict[str, int] = {}             # peer -> when its late report was judged alone
+        self._steal_hist: collections.deque = collections.deque(maxlen=256)
+        self._armed: dict[str, bool] = {}           # watchdog input -> below its timeout last tick
         self._shifts_applied: set[int] = set()
         self._stall_error = ""
         self._steal_base = 0
@@ -341,6 +350,21 @@ class ProcessRunner:
         """Hypervisor steal time of the whole machine (/proc/stat, USER_HZ ticks), sampled
         every few ticks: the baseline a late wake-up is measured against."""
         self._steal_base = read_steal_ns()
+        self._steal_hist.append((monotonic_ns(), self._steal_base))
+
+    def _steal_since_ms(self, t_ns: int) -> float:
+        """Steal time since the last sample taken at or before ``t_ns`` [ms].  A stolen
+        vCPU's steal is accounted when it runs again, so this grows for a few ms after the
+        stalled processes wake: the plant re-checks undecided reports for STEAL_LAG_NS."""
+        base = None
+        for t, v in self._steal_hist:
+            if t <= t_ns:
+                base = v
+            else:
+                break
+        if base is None:
+            base = self._steal_hist[0][1] if self._steal_hist else read_steal_ns()
+        return max(0.0, (read_steal_ns() - base) / 1e6)
 
     def _poll_ctl(self, k: int, timer: PeriodicTimer):
         """Read the control events of the run (every real-time tick, ~1 us when there are
@@ -368,19 +392,22 @@ class ProcessRunner:
         common interval, or the machine's steal time covers the late interval (the hypervisor
         took the CPU away: a stall of part of the host freezes the processes on it).  A late
         process alone without steal (frozen, SIGSTOPped, starved) is not: no decision."""
-        reps = list(self._late_reports.values()) + ([own] if own else [])
+        reps = {**self._late_reports, **({"plant": own} if own else {})}
         if not reps:
             return False
-        lo, hi = max(r[0] for r in reps), min(r[1] for r in reps)
+        lo, hi = max(r[0] for r in reps.values()), min(r[1] for r in reps.values())
         late_ms = (hi - lo) / 1e6
-        steal = max(r[2] for r in reps)
-        everyone = own is not None and len(reps) == len(NAMES)
+        everyone = len(reps) == len(NAMES)
+        steal = max([r[2] for r in reps.values()]
+                    + [self._steal_since_ms(min(r[0] for r in reps.values()) - 10_000_000)])
         if hi - lo < self.host_stall_ns // 2 or not (everyone or steal >= 0.5 * late_ms):
             if own is None:
-                # reports too old to belong together with anything still to come: drop them
+                # no decision STEAL_LAG_NS after a report's wake-up: that process was late
+                # alone (frozen, SIGSTOPped, starved); its peers' watchdogs act as they must
                 now = monotonic_ns()
-                for n in [n for n, r in self._late_reports.items() if now - r[1] > 4 * STALL_WAIT_NS]:
+                for n in [n for n, r in self._late_reports.items() if now - r[1] > STEAL_LAG_NS]:
                     del self._late_reports[n]
+                    self._lone[n] = now
             return False
         self._late_reports.clear()
         P = self.period_ns
@@ -408,6 +435,50 @@ class ProcessRunner:
         timer.epoch_ns += shift
         self._epoch += shift
 
+    def _defer_watchdogs(self, k, timer, watch, needed, inputs, ages):
+        """Real time: an input is about to reach its watchdog's age.  Before the watchdog acts,
+        find out whether its producer is frozen by a stall of part of the host (then emulated
+        time pauses and the watchdog must not act) - wait, up to DEFER_NS, until the producer
+        is back (its messages arrive again and the schedule has caught up), or it was judged
+        late alone, or it is gone.  Returns the ages now; records what was waited for."""
+        wd = self.node.watchdogs()
+        now = monotonic_ns()
+        # only a producer that has gone silent on the wire (not messages lost by the emulated
+        # channel, which must trip the watchdog on time)
+        due = [l for l, tmo in wd.items() if tmo and ages.get(l, 0) >= tmo and self._armed.get(l, True)
+               and now - self.inputs[l].last_arrival_ns > (tmo // 2) * self.period_ns]
+        for l, tmo in wd.items():
+            if tmo and l in ages:
+                self._armed[l] = ages[l] < tmo
+        if not due:
+            return
+        t0 = monotonic_ns()
+        n0 = len(self._shifts_applied)
+        lone0 = {PEERS[l]: self._lone.get(PEERS[l]) for l in due}
+        outcome = "timeout"
+        while monotonic_ns() - t0 < DEFER_NS:
+            sleep_until_ns(monotonic_ns() + 500_000)
+            self._poll_ctl(k, timer)
+            if self._stall_error:
+                raise RunError(self._stall_error)
+            for l in due:
+                inputs[l], ages[l] = self.inputs[l].freshest(k, needed[l])
+            if all(ages[l] < wd[l] for l in due) and monotonic_ns() >= timer.deadline_ns(k):
+                outcome = "host stall: paused" if len(self._shifts_applied) > n0 else "producer back"
+                break
+            if any(PEERS[l] in watch.dead for l in due):
+                outcome = "producer gone"
+                break
+            if any(self._lone.get(PEERS[l]) != lone0[PEERS[l]] for l in due):
+                outcome = "producer late alone"
+                break
+        for l, tmo in wd.items():
+            if tmo and l in ages:
+                self._armed[l] = ages[l] < tmo
+        self._event("watchdog_deferred", k, waited_ms=(monotonic_ns() - t0) / 1e6, outcome=outcome,
+                    inputs=due, cause=f"{', '.join(due)} at its watchdog: waited to tell a host stall "
+                                      f"from a lost link ({outcome})")
+
     def _on_late_wake(self, k: int, late: int, timer: PeriodicTimer) -> int:
         """Tick k woke ``late`` ns after its deadline: report it (with the steal time since
         the last sample) and wait briefly for the plant's decision.  Under ``pause`` a host
@@ -432,6 +503,8 @@ class ProcessRunner:
             sleep_until_ns(monotonic_ns() + 200_000)
         if self._stall_error:
             raise RunError(self._stall_error)
+        if len(self._shifts_applied) == n0 and self.node.name == "plant":
+            self._late_reports["plant"] = own        # re-checked against the steal time
         if len(self._shifts_applied) == n0:
             self._event("late_wake", k, late_ms=late / 1e6, steal_ms=steal_ms,
                         cause=f"{self.node.name} woke {late / 1e6:.1f} ms late, alone (not a host "
@@ -452,16 +525,23 @@ class ProcessRunner:
         # the ring holds the whole run up to a minute (a starved writer never costs a row
         # there), 64 s of rows beyond
         cap = min(node.last - node.first + 2, RING_ROWS_MAX)
-        rec = RingRecorder(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
+        # TELEOP_RECORDER=inline: the former in-loop recorder, for A/B measurements only
+        Rec = RingRecorder
+        kw = dict(log=self.log, wait_ready=False, capacity=cap)
+        if os.environ.get("TELEOP_RECORDER") == "inline":
+            from .record import Recorder as Rec
+            kw = {}
+        rec = Rec(self.dir / f"record_{node.name}.arrows", node.columns(), self.sc.run.flush_ticks,
                            {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook,
-                           log=self.log, wait_ready=False, capacity=cap)
+                           **kw)
         in_links = list(self.inputs)
         tcols = (["lateness_us", "wait_us", "compute_us", "missed"] + [f"age_ticks_{l}" for l in in_links]
                  + [f"latency_us_{l}" for l in in_links])
-        trec = RingRecorder(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
-                            on_flush=hook, log=self.log, wait_ready=False, capacity=cap)
-        rec.wait_ready()
-        trec.wait_ready()
+        trec = Rec(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
+                   on_flush=hook, **kw)
+        for r in (rec, trec):
+            if hasattr(r, "wait_ready"):
+                r.wait_ready()
         self._recorders = {"record": rec, "timing": trec}
         self._sched_desc = describe_scheduling()     # as ticking (the wrap-up drops it)
         epoch = self.handshake()
@@ -559,6 +639,8 @@ class ProcessRunner:
                         inputs[link], ages[link] = inp.freshest(k, stamp)
                     else:
                         inputs[link], ages[link] = inp.wait_for(k, stamp, watch)
+                if realtime and ages:
+                    self._defer_watchdogs(k, timer, watch, node.needed(k), inputs, ages)
                 t1 = pc()
                 outs, row = node.tick(k, inputs, ages)
                 now = monotonic_ns()
@@ -622,6 +704,8 @@ class ProcessRunner:
             gc.unfreeze()
             watch.stop.set()
             self.recording = {name: r.close() for name, r in self._recorders.items()}
+            if not all(isinstance(v, dict) for v in self.recording.values()):
+                self.recording = None
         self.gc_collected = gc.collect()
         self.missed = missed
         wall = time.perf_counter() - t_start

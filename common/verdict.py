@@ -18,8 +18,11 @@ verdict        exit meaning
 ============== ==== ==============================================================
 ``ok``            0 complete, no safety function acted, timing within the thresholds
 ``interrupted`` 130 stopped by SIGINT/SIGTERM
-``host_stall``    6 the whole host stalled and the policy was ``fail`` (the run
-                    stopped there: its record is partial, that is not a fault)
+``host_stall``    6 the host stalled and the policy was ``fail`` (the run stopped
+                    there: its record is partial, that is not a fault), or a safety
+                    function acted during a stall of part of the host (the processes
+                    on the other vCPU ran on, their watchdogs tripped before the
+                    stall could be known): the run is spoiled by the host
 ``fault``         3 a process failed (non-finite output, lost peer, crash), or the
                     record is incomplete
 ``safety_stop``   4 a watchdog, the brake, a hold, a protective stop or the
@@ -151,9 +154,21 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
         reasons["fault"].append(f"{p}: {f}")
     if partial:
         reasons["fault"].append(f"partial run: {partial_reason}")
+    # a stall of part of the host (one vCPU taken away) is known only when the stalled
+    # processes wake; by then the others may have run on and their watchdogs tripped.  A
+    # safety event inside the stall the plant decided on is the host's doing, not the
+    # emulated system's: the run is spoiled by a host stall, and says so
+    windows = [(e["t_s"] - e.get("stall_ms", 0.0) / 1e3 - 0.002, e["t_s"] + 0.002, e)
+               for e in events if e["kind"] == "host_stall" and e.get("process") == "plant"]
     for e in events:
         if e["kind"] in SAFETY_KINDS:
-            reasons["safety_stop"].append(f"{e['process']} {e['kind']} at tick {e['tick']}: {e['cause']}")
+            w = next((w for w in windows if w[0] <= e["t_s"] <= w[1]), None)
+            if w is not None:
+                reasons["host_stall"].append(
+                    f"{e['process']} {e['kind']} at tick {e['tick']} happened during a host stall of "
+                    f"{w[2]['stall_ms']:.0f} ms ({w[2]['cause']}): the run is spoiled by the host")
+            else:
+                reasons["safety_stop"].append(f"{e['process']} {e['kind']} at tick {e['tick']}: {e['cause']}")
     if mode == "realtime":
         for p, m in sorted(metas.items()):
             t = m.get("timing") or {}

@@ -80,6 +80,15 @@ def test_decide_order_and_thresholds():
     intr = {**stall, "master": _meta(err="interrupted (SIGINT/SIGTERM)")}
     assert d(events=brake, metas=intr, mode="realtime", partial=False)[0] == "interrupted"
     assert d(events=[], metas={}, mode="reference", partial=False, faults={"slave": "non-finite"})[0] == "fault"
+    # a brake inside a stall the plant decided on (a stall of part of the host) is the
+    # host's doing; one outside it is a safety stop
+    hs = {"tick": 1065, "t_s": 1.065, "process": "plant", "kind": "host_stall", "stall_ms": 100.0,
+          "cause": "host stall of 100.0 ms (hypervisor steal 100 ms): emulated time paused"}
+    inside = [{"tick": 983, "t_s": 0.983, "process": "plant", "kind": "brake", "cause": "c"}, hs]
+    v, why = d(events=inside, metas=ok, mode="realtime", partial=False)
+    assert v == "host_stall" and "during a host stall of 100 ms" in why[0]
+    outside = [{"tick": 900, "t_s": 0.900, "process": "plant", "kind": "brake", "cause": "c"}, hs]
+    assert d(events=outside, metas=ok, mode="realtime", partial=False)[0] == "safety_stop"
     lossy = {**ok, "plant": {**_meta(), "recording": {"record": {"dropped": 3, "error": None}}}}
     v, why = d(events=[], metas=lossy, mode="realtime", partial=False)
     assert v == "fault" and "3 record rows dropped" in why[0]
