@@ -236,6 +236,7 @@ class ProcessRunner:
         self.events_dropped = 0
         self._late_reports: dict[str, tuple] = {}   # peer -> (deadline, wake [ns], steal [ms], tick)
         self._lone: dict[str, int] = {}             # peer -> when its late report was judged alone
+        self._decided: list[tuple[int, int]] = []   # late intervals of the stalls decided (plant)
         self._steal_hist: collections.deque = collections.deque(maxlen=256)
         self._armed: dict[str, bool] = {}           # watchdog input -> below its timeout last tick
         self._shifts_applied: set[int] = set()
@@ -392,6 +393,15 @@ class ProcessRunner:
         common interval, or the machine's steal time covers the late interval (the hypervisor
         took the CPU away: a stall of part of the host freezes the processes on it).  A late
         process alone without steal (frozen, SIGSTOPped, starved) is not: no decision."""
+        # a report whose late interval lies within a stall already decided belongs to it
+        # (a process that woke after the decision): it must not pause the run a second time
+        for n, r in list(self._late_reports.items()):
+            if any(lo0 - 2 * self.period_ns <= r[0] and r[1] <= hi0 + STEAL_LAG_NS
+                   for lo0, hi0 in self._decided[-4:]):
+                del self._late_reports[n]
+        if own and any(lo0 - 2 * self.period_ns <= own[0] and own[1] <= hi0 + STEAL_LAG_NS
+                       for lo0, hi0 in self._decided[-4:]):
+            own = None
         reps = {**self._late_reports, **({"plant": own} if own else {})}
         if not reps:
             return False
@@ -410,6 +420,7 @@ class ProcessRunner:
                     self._lone[n] = now
             return False
         self._late_reports.clear()
+        self._decided.append((lo, hi))
         P = self.period_ns
         shift = (int(hi - lo) // P + 1) * P
         why = ("every process late" if everyone else f"hypervisor steal {steal:.0f} ms")
