@@ -102,10 +102,16 @@ def test_literal_variant_diverges_as_the_linear_analysis_predicts(sc, tmp_path, 
         warnings.simplefilter("ignore", RuntimeWarning)
         m, a = _run(s, tmp_path, 400)
     lv = a["lambda_v_n"]
-    bad = ~np.isfinite(lv) | (np.abs(lv) > 1e4)
-    assert bad.any(), "the literal variant should diverge within 400 ticks"
+    # it diverges - or the safety chain cuts it first: the slave's protective stop freezes
+    # it (anti-windup), its feedback says so, and the master stops rendering
+    stopped = (a["slave_protective_stop"] > 0.5) & (a["master_feedback_lost"] > 0.5)
+    bad = ~np.isfinite(lv) | (np.abs(lv) > 1e4) | stopped
+    assert bad.any(), "the literal variant should diverge (or be stopped) within 400 ticks"
     k_bad = int(np.flatnonzero(bad)[0])
-    assert m["contact_lost_ticks"] > 0 or m["force_err_rms_n"] is None or m["force_err_rms_n"] > 10
+    assert k_bad > 60, "the growth windows below need ticks 0..60 before the stop"
+    assert m["verdict"] != "ok"
+    assert m["contact_lost_ticks"] > 0 or m["force_err_rms_n"] is None or m["force_err_rms_n"] > 10 \
+        or stopped.any()
     # The unstable mode of the closed loop is the one of the linearised normal update at the
     # apparent normal mass of the moment: same frequency (to 5 %), growing.
     master = build(s).master
