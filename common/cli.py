@@ -101,9 +101,16 @@ def cmd_bench(args) -> int:
     return bench_main(args)
 
 
-def main(argv=None) -> int:
+def entry() -> int:
+    """The ``teleop`` console command: ``main`` with the default SIGPIPE action, so that
+    ``teleop compare A B | head`` ends quietly (not set by ``main`` itself: a caller in the
+    same process, e.g. a test runner, keeps its own)."""
     import signal
-    signal.signal(signal.SIGPIPE, signal.SIG_DFL)       # `teleop compare A B | head` is fine
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    return main()
+
+
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="teleop", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("sim", help="in-process reference run of a scenario")
@@ -213,4 +220,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())
