@@ -45,7 +45,7 @@ STATUS_EVERY_S = 0.5
 HOST_STALL_MS = 3.0
 STALL_WAIT_NS = 3_000_000      # how long a late process waits for its peers' stall reports
 STEAL_LAG_NS = 30_000_000      # how long the plant re-checks a late report against steal time
-DEFER_NS = 200_000_000         # how long a watchdog trip waits to learn whether it is a host stall
+DEFER_NS = 150_000_000         # how long a watchdog trip waits to learn whether it is a host stall
 MAX_EVENTS = 1000
 RING_ROWS_MAX = 65536
 SAFE_HOLD_TICKS = 5            # a survivor stops after this many ticks in its safe state
@@ -395,12 +395,13 @@ class ProcessRunner:
         process alone without steal (frozen, SIGSTOPped, starved) is not: no decision."""
         # a report whose late interval lies within a stall already decided belongs to it
         # (a process that woke after the decision): it must not pause the run a second time
+        def covered(r):
+            return any(min(r[1], hi0) - max(r[0], lo0) >= 0.5 * (r[1] - r[0])
+                       for lo0, hi0 in self._decided[-4:])
         for n, r in list(self._late_reports.items()):
-            if any(lo0 - 2 * self.period_ns <= r[0] and r[1] <= hi0 + STEAL_LAG_NS
-                   for lo0, hi0 in self._decided[-4:]):
+            if covered(r):
                 del self._late_reports[n]
-        if own and any(lo0 - 2 * self.period_ns <= own[0] and own[1] <= hi0 + STEAL_LAG_NS
-                       for lo0, hi0 in self._decided[-4:]):
+        if own and covered(own):
             own = None
         reps = {**self._late_reports, **({"plant": own} if own else {})}
         if not reps:
@@ -474,8 +475,13 @@ class ProcessRunner:
                 raise RunError(self._stall_error)
             for l in due:
                 inputs[l], ages[l] = self.inputs[l].freshest(k, needed[l])
-            if all(ages[l] < wd[l] for l in due) and monotonic_ns() >= timer.deadline_ns(k):
-                outcome = "host stall: paused" if len(self._shifts_applied) > n0 else "producer back"
+            back = all(self.inputs[l].last_arrival_ns > t0 for l in due)   # sending again
+            paused = len(self._shifts_applied) > n0
+            if back and (not paused or monotonic_ns() >= timer.deadline_ns(k)):
+                # after a pause, not before this tick's (shifted) deadline: the producer
+                # catches up meanwhile; without one the producer is alive: the watchdog
+                # acts on the ages as they are
+                outcome = "host stall: paused" if paused else "producer back"
                 break
             if any(PEERS[l] in watch.dead for l in due):
                 outcome = "producer gone"
