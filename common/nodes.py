@@ -62,7 +62,10 @@ class Node:
                     self.fault = f"non-finite {link} at tick {k}: {self.name} stopped sending it"
         return outs
     def watchdogs(self) -> dict:
-        """{input link: age in ticks at which its watchdog acts} (0: none)."""
+        """{input link: age in ticks} of the watchdogs whose action is latched (the plant's
+        brake): in real time such a trip first waits to learn whether its producer is frozen
+        by a host stall (``runtime``).  The others (hold, freeze, no rendering) recover by
+        themselves when the input returns, and act at once.  0: none."""
         return {}
 
     def in_safe_state(self) -> bool:
@@ -185,9 +188,6 @@ class SlaveNode(Node):
     def in_safe_state(self):
         return self.hold is not None or self.frozen_since >= 0 or bool(self.stopped)
 
-    def watchdogs(self):
-        return {"joint_state": self.sf.slave_state_timeout_ticks,
-                "master_command": self.sf.slave_master_timeout_ticks}
 
     def tick(self, k, inputs, ages):
         sf = self.sf
@@ -288,8 +288,6 @@ class MasterNode(Node):
     def in_safe_state(self):
         return not self.rendering
 
-    def watchdogs(self):
-        return {"slave_feedback": self.tmo}
 
     def columns(self):
         return self.m.diag_columns() + ["master_feedback_lost", "age_slave_feedback_ticks"]

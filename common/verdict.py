@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 FRESH_MIN = 0.99
+AFTER_STALL_S = 0.12     # a transient watchdog this soon after a host stall is the stall's
 OVERRUNS_PER_10K = 10
 
 EXIT = {"ok": 0, "interrupted": 130, "fault": 3, "host_stall": 6, "safety_stop": 4, "degraded": 5}
@@ -158,11 +159,15 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
     # processes wake; by then the others may have run on and their watchdogs tripped.  A
     # safety event inside the stall the plant decided on is the host's doing, not the
     # emulated system's: the run is spoiled by a host stall, and says so
+    # (and the transient ones - hold, freeze, state or feedback lost - that begin within the
+    # longest watchdog time after it: the processes on the other side are still catching up)
     windows = [(e["t_s"] - e.get("stall_ms", 0.0) / 1e3 - 0.002, e["t_s"] + 0.002, e)
                for e in events if e["kind"] == "host_stall" and e.get("process") == "plant"]
+    transient = [(a, b + AFTER_STALL_S, e) for a, b, e in windows]
     for e in events:
         if e["kind"] in SAFETY_KINDS:
-            w = next((w for w in windows if w[0] <= e["t_s"] <= w[1]), None)
+            ws = windows if e["kind"] in ("brake", "protective_stop") else transient
+            w = next((w for w in ws if w[0] <= e["t_s"] <= w[1]), None)
             if w is not None:
                 reasons["host_stall"].append(
                     f"{e['process']} {e['kind']} at tick {e['tick']} happened during a host stall of "
