@@ -1,4 +1,8 @@
-"""``teleop``: the command-line entry point (sim, report, compare, bench)."""
+"""``teleop``: the teleoperation emulator's command line.
+
+commands: sim (in-process reference run), start (the three processes: what
+scripts/start_all.sh runs), report, compare, soak, tap, bench, faults, study, netns.
+Exit status of sim, start and report: the run's verdict (0 ok; docs/realtime.md)."""
 from __future__ import annotations
 
 import argparse
@@ -111,7 +115,14 @@ def entry() -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="teleop", description=__doc__)
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        ver = version("teleop-emulator")
+    except PackageNotFoundError:
+        ver = "unknown (not installed)"
+    p = argparse.ArgumentParser(prog="teleop", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"teleop-emulator {ver}")
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("sim", help="in-process reference run of a scenario")
     s.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
@@ -141,18 +152,26 @@ def main(argv=None) -> int:
                    help="compare only ticks START <= tick < END (either side optional: defaults to "
                         "the common first / last tick); both runs must have every tick in it")
     c.set_defaults(fn=cmd_compare)
-    st = sub.add_parser("start", help="start plant, slave and master (what scripts/start_all.sh runs)")
-    st.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
-    st.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
+    st = sub.add_parser("start", help="start plant, slave and master (what scripts/start_all.sh runs)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                        epilog="exit status: the run's verdict: 0 ok, 3 fault, 4 safety_stop, "
+                        "5 degraded, 6 host_stall, 130 interrupted; 2 bad scenario or arguments")
+    st.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    st.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime",
+                    help="real time (1 kHz deadlines) or lock-step (deterministic, equals the reference)")
     st.add_argument("--out", help="run directory (default runs/<run-id>)")
-    st.add_argument("--run-id")
+    st.add_argument("--run-id", help="run id shared by the three processes (default: time and pid)")
     st.add_argument("--except", dest="except_", action="append", metavar="NAME",
                     help="do not start this process (start it by hand, e.g. in a debugger)")
     st.add_argument("--viewer", action="store_true", help="show the rerun viewer live")
-    st.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock")
+    st.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock",
+                    help="Zenoh link between the processes (tcp: 127.0.0.1)")
     st.add_argument("--ticks", type=positive_int, help="shorten the run to this many ticks")
-    st.add_argument("--peer-timeout", type=float, default=30.0)
-    st.add_argument("--join-timeout", type=float, default=60.0)
+    st.add_argument("--peer-timeout", type=float, default=30.0,
+                    help="lock-step: seconds a process waits for a silent peer before the run ends "
+                         "naming it (0: forever; --except implies 0)")
+    st.add_argument("--join-timeout", type=float, default=60.0,
+                    help="seconds to wait for the three processes to join (0: forever)")
     st.add_argument("--rt", choices=["auto", "require", "off"], default="auto",
                     help="real-time policy of the three processes: auto (default) = SCHED_FIFO "
                          "(plant 52, slave 51, master 50) and mlockall where permitted, else one "
@@ -171,7 +190,7 @@ def main(argv=None) -> int:
     st.add_argument("--can-channel", help="SocketCAN interface (default vcan0)")
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
-    st.add_argument("--no-figures", action="store_true")
+    st.add_argument("--no-figures", action="store_true", help="metrics only, no PNG figures")
     st.set_defaults(fn=lambda a: __import__("common.startall", fromlist=["main"]).main(a))
     f = sub.add_parser("faults", help="inject faults (killed processes, bad messages, lost links) and report")
     f.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
@@ -192,7 +211,8 @@ def main(argv=None) -> int:
     b.add_argument("--quick", action="store_true", help="the short set (under a minute)")
     b.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     b.add_argument("--repeat", type=int, default=3)
-    b.add_argument("--out", help="write bench_compute.json here")
+    b.add_argument("--out", help="output directory (default runs/bench-<time>); `bench compute`: "
+                                 "directory for bench_compute.json")
     b.set_defaults(fn=cmd_bench)
     sk = sub.add_parser("soak", help="N real-time runs of `teleop start` (optionally beside CPU "
                         "burners) tabulated with the bare-loop floor: soak.md, soak.json, soak.png",

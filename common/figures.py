@@ -193,7 +193,8 @@ def timing_figure(timing: dict, out_path: str | Path, mode: str = "") -> Path:
     for x in ax:
         x.set_yscale("log")
         x.grid(alpha=0.3, which="both")
-        x.legend(fontsize=7)
+        if x.get_legend_handles_labels()[0]:        # (lock-step: no lateness histogram)
+            x.legend(fontsize=7)
     out_path = Path(out_path)
     _save(fig, out_path)
     return out_path
