@@ -587,6 +587,7 @@ class ProcessRunner:
         error = None
         k = node.first
         missed = 0
+        last_pub = 0
         behind = False
         stall_ns = self.host_stall_ns
         # no garbage collection inside the loop: what set-up left is frozen (never scanned),
@@ -666,7 +667,11 @@ class ProcessRunner:
                 # so a late process recovers by computing (every tick: the cores are
                 # discrete-time systems of period dt, the plant is physics) without a burst
                 # of stale messages.  Each such tick is a missed cycle.
-                skip = realtime and k < node.last and now >= timer.deadline_ns(k + 1)
+                # ... but at most one period without any message: while it catches up, the
+                # tick computed when a period has passed since the last publication goes out,
+                # so its peers keep hearing from it (no burst: one message per period)
+                skip = (realtime and k < node.last and now >= timer.deadline_ns(k + 1)
+                        and now - last_pub < self.period_ns)
                 if skip:
                     missed += 1
                     ev = self.events[-1] if self.events else None
@@ -676,6 +681,7 @@ class ProcessRunner:
                         self._event("missed_cycles", k, count=1,
                                     cause="computed after the next deadline: not published")
                 else:
+                    last_pub = now
                     for link, vals in outs.items():
                         pub, codec = self.pubs[link]
                         pub(codec.encode(k, seq, now, vals))
