@@ -37,15 +37,20 @@ def _warm_up():
     _warm = True
 
 
+def check_columns(columns: list[str]) -> None:
+    """A record's signal columns: no reserved name (``tick``, ``t_s``), no duplicate."""
+    reserved = {"tick", "t_s"} & set(columns)
+    if reserved:
+        raise ValueError(f"record columns {sorted(reserved)} are reserved (written by the recorder)")
+    if len(set(columns)) != len(columns):
+        dup = sorted({c for c in columns if columns.count(c) > 1})
+        raise ValueError(f"duplicate record columns: {dup}")
+
+
 class Recorder:
     def __init__(self, path: str | Path, columns: list[str], flush_ticks: int = 100,
                  metadata: dict[str, str] | None = None, on_flush=None):
-        reserved = {"tick", "t_s"} & set(columns)
-        if reserved:
-            raise ValueError(f"record columns {sorted(reserved)} are reserved (written by the recorder)")
-        if len(set(columns)) != len(columns):
-            dup = sorted({c for c in columns if columns.count(c) > 1})
-            raise ValueError(f"duplicate record columns: {dup}")
+        check_columns(columns)
         self.columns = ["tick", "t_s"] + list(columns)
         fields = [pa.field("tick", pa.int64())] + [pa.field(c, pa.float64()) for c in self.columns[1:]]
         self.schema = pa.schema(fields, metadata=metadata or {})

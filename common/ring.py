@@ -289,12 +289,8 @@ class RingRecorder:
                  term_grace_s: float = 10.0, close_timeout_s: float = 10.0,
                  start_timeout_s: float = 30.0, writer_policy: str = "batch", writer_nice: int = 10,
                  writer_cpus=None, live_period_s: float = 0.1, log=None, wait_ready: bool = True):
-        reserved = {"tick", "t_s"} & set(columns)
-        if reserved:
-            raise ValueError(f"record columns {sorted(reserved)} are reserved (written by the recorder)")
-        if len(set(columns)) != len(columns):
-            dup = sorted({c for c in columns if columns.count(c) > 1})
-            raise ValueError(f"duplicate record columns: {dup}")
+        from .record import check_columns
+        check_columns(columns)
         if int(capacity) < 2:
             raise ValueError("ring capacity must be at least 2 rows")
         if writer_policy not in ("batch", "idle", "normal"):

@@ -170,6 +170,13 @@ def _stop_all(pids, sig):
             pass
 
 
+def _freeze(pids, s=0.06):
+    """SIGSTOP these processes (ours) for ``s`` seconds, at once."""
+    _stop_all(pids, signal.SIGSTOP)
+    time.sleep(s)
+    _stop_all(pids, signal.SIGCONT)
+
+
 @pytest.mark.parametrize("who", ["slave", "all"])
 def test_frozen_process_in_real_time(tmp_path, who):
     """A 60 ms SIGSTOP.  The slave alone: a lost link, the plant's watchdog brakes (an event
@@ -181,10 +188,7 @@ def test_frozen_process_in_real_time(tmp_path, who):
         deadline = time.monotonic() + 120
         pids = _pids(out, deadline)
         _wait_running(tmp_path / f"frz{who}.console", 1.2, deadline)
-        victims = [pids["slave"]] if who == "slave" else [pids[n] for n in ("plant", "slave", "master")]
-        _stop_all(victims, signal.SIGSTOP)
-        time.sleep(0.06)
-        _stop_all(victims, signal.SIGCONT)
+        _freeze([pids["slave"]] if who == "slave" else [pids[n] for n in ("plant", "slave", "master")])
         rc = _finish(p, log)
     finally:
         if p.poll() is None:
@@ -227,10 +231,7 @@ def test_host_stall_fail_policy_ends_the_run(tmp_path):
         deadline = time.monotonic() + 120
         pids = _pids(out, deadline)
         _wait_running(tmp_path / "stallfail.console", 1.2, deadline)
-        victims = [pids[n] for n in ("plant", "slave", "master")]
-        _stop_all(victims, signal.SIGSTOP)
-        time.sleep(0.06)
-        _stop_all(victims, signal.SIGCONT)
+        _freeze([pids[n] for n in ("plant", "slave", "master")])
         rc = _finish(p, log)
     finally:
         if p.poll() is None:
