@@ -115,17 +115,19 @@ def unsafe_survivors(states: dict) -> list[str]:
     return out
 
 
-def _children_of(pid: int) -> list[int]:
-    kids = []
+def _proc_stats():
+    """(pid, the fields of /proc/<pid>/stat after the command name) of every process."""
     for d in os.listdir("/proc"):
         if d.isdigit():
             try:
                 st = Path(f"/proc/{d}/stat").read_text()
             except OSError:
                 continue
-            if int(st[st.rfind(")") + 2:].split()[1]) == pid:
-                kids.append(int(d))
-    return kids
+            yield int(d), st[st.rfind(")") + 2:].split()
+
+
+def _children_of(pid: int) -> list[int]:
+    return [p for p, f in _proc_stats() if int(f[1]) == pid]
 
 
 def _cmdline(pid: int) -> str:
@@ -156,17 +158,7 @@ def _killpg_ours(pid: int, run_id: str, sig=signal.SIGKILL, group=True):
 
 def _group_members(pgid: int) -> list[int]:
     """Live processes in process group ``pgid`` (e.g. a killed process's record writer)."""
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                st = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            f = st[st.rfind(")") + 2:].split()
-            if int(f[2]) == pgid and f[0] != "Z":
-                out.append(int(d))
-    return out
+    return [p for p, f in _proc_stats() if int(f[2]) == pgid and f[0] != "Z"]
 
 
 def _remove_run_sockets(run_id: str, victim: str):

@@ -241,7 +241,6 @@ class ProcessRunner:
         self._armed: dict[str, bool] = {}           # watchdog input -> below its timeout last tick
         self._shifts_applied: set[int] = set()
         self._stall_error = ""
-        self._steal_base = 0
         self.peers_needed = sorted({PEERS[i.link] for i in node.inputs}
                                    | {n for n in NAMES if n != node.name})
         self._dead: set[str] = set()
@@ -350,8 +349,7 @@ class ProcessRunner:
     def _steal_sample(self):
         """Hypervisor steal time of the whole machine (/proc/stat, USER_HZ ticks), sampled
         every few ticks: the baseline a late wake-up is measured against."""
-        self._steal_base = read_steal_ns()
-        self._steal_hist.append((monotonic_ns(), self._steal_base))
+        self._steal_hist.append((monotonic_ns(), read_steal_ns()))
 
     def _steal_since_ms(self, t_ns: int) -> float:
         """Steal time since the last sample taken at or before ``t_ns`` [ms].  A stolen
@@ -505,7 +503,7 @@ class ProcessRunner:
         peers' watchdogs see a lost link, as they must.  Returns the lateness now."""
         deadline = timer.deadline_ns(k)
         wake = deadline + late
-        steal_ms = max(0.0, (read_steal_ns() - self._steal_base) / 1e6)
+        steal_ms = max(0.0, (read_steal_ns() - self._steal_hist[-1][1]) / 1e6)
         own = (deadline, wake, steal_ms, k)
         n0 = len(self._shifts_applied)
         if self.node.name != "plant":
@@ -651,14 +649,15 @@ class ProcessRunner:
                 t0 = pc()
                 ages = {}
                 inputs = {}
-                for link, stamp in node.needed(k).items():
+                needed = node.needed(k)
+                for link, stamp in needed.items():
                     inp = self.inputs[link]
                     if realtime:
                         inputs[link], ages[link] = inp.freshest(k, stamp)
                     else:
                         inputs[link], ages[link] = inp.wait_for(k, stamp, watch)
                 if realtime and ages:
-                    self._defer_watchdogs(k, timer, watch, node.needed(k), inputs, ages)
+                    self._defer_watchdogs(k, timer, watch, needed, inputs, ages)
                 t1 = pc()
                 outs, row = node.tick(k, inputs, ages)
                 now = monotonic_ns()
