@@ -176,6 +176,10 @@ def main(argv=None) -> int:
                     help="real-time policy of the three processes: auto (default) = SCHED_FIFO "
                          "(plant 52, slave 51, master 50) and mlockall where permitted, else one "
                          "warning; require = fail instead; off = default scheduling (docs/realtime.md)")
+    st.add_argument("--keep-awake", choices=["auto", "on", "off"], default="off",
+                    help="real time: keep every CPU from halting while the run lasts (one SCHED_IDLE "
+                         "spinner per CPU, preempted by everything else); default off; auto = on in a "
+                         "virtual machine whose idle CPUs halt (docs/realtime.md)")
     st.add_argument("--host-stall", choices=["pause", "fail"], default="pause",
                     help="real time: what a stall of the whole host does (all three processes late "
                          "together): pause = emulated time pauses for it (an event, the run goes "

@@ -50,6 +50,8 @@ MAX_EVENTS = 1000
 RING_ROWS_MAX = 65536
 SAFE_HOLD_TICKS = 5            # a survivor stops after this many ticks in its safe state
 MAX_PAUSE_TICKS = 1000         # a longer host stall is not paused: the run ends (host_stall)
+LAST_WORDS_S = 0.5             # lock-step: how long the messages a departed peer sent may trail
+                               # its liveliness token (another transport, e.g. CAN, is slower)
 
 
 class RunError(RuntimeError):
@@ -74,6 +76,7 @@ class _Input:
         self.used_latency_us = float("nan")
         self.k_now = 0
         self.max_lead = max_lead
+        self._drained_after_loss = False
 
     @property
     def last_stamp(self):
@@ -119,6 +122,7 @@ class _Input:
         try:
             while self.rx.max_seen < stamp:
                 if PEERS[self.spec.link] in watch.dead:      # its producer is gone: stop waiting
+                    self._last_words(stamp)
                     return self.freshest(k, stamp)
                 if watch.reason:
                     raise RunError(watch.reason)
@@ -131,6 +135,23 @@ class _Input:
         finally:
             watch.end_wait()
         return self._select(k, stamp)
+
+    def _last_words(self, stamp: int):
+        """Once per departed producer: its last messages may still be on their way when its
+        liveliness token is gone (the token travels on Zenoh, the link maybe on CAN, and a
+        process that finished its run drops its token at once).  Wait for them, bounded by
+        ``LAST_WORDS_S``, so that a complete run stays bit-identical to the reference."""
+        if self._drained_after_loss:
+            return
+        self._drained_after_loss = True
+        end = monotonic_ns() + int(LAST_WORDS_S * 1e9)
+        while self.rx.max_seen < stamp and (left := end - monotonic_ns()) > 0:
+            raw = self.sub.recv(left / 1e9)
+            if raw is None and monotonic_ns() < end:      # subscription closed
+                return
+            if raw:
+                self._accept(raw, monotonic_ns())
+                self.drain()
 
     def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
         """Real time: the newest message usable by tick k, else the last one used."""
@@ -715,6 +736,11 @@ class ProcessRunner:
             # the loop is over: the wrap-up (records, summary, rerun export) must not run at
             # real-time priority while the peers may still be ticking on these two cores
             drop_rt()
+            # the loop is over (teleop start gives the wrap-up its own, longer bound)
+            try:
+                self._ctl("stopped", ok=error is None, error=error, tick=k)
+            except Exception:
+                pass
             # "alive" means ticking: the peers learn at once that this process stopped, not
             # after its wrap-up (records, summary, rerun export) when the session closes
             try:

@@ -130,6 +130,7 @@ def summarize_run(run_dir: Path, rc, floor_p99_us=None, name: str | None = None)
            "missed_cycles": _sum_or_none(p["missed_cycles"] for p in procs.values()),
            "host_stalls": _sum_or_none(p["host_stalls"] for p in procs.values()),
            "processes": procs, "links": links,
+           "keep_awake": ((info or {}).get("keep_awake") or {}).get("on"),
            "source": "metrics.json" if m is not None else ("run.json" if info is not None else None)}
     if verdict is not None:
         row["ok"], row["judged_by"] = verdict == "ok", "verdict"
@@ -393,7 +394,33 @@ def floor_policy(extra=()) -> tuple[int | None, str]:
     return prio, f"SCHED_FIFO {prio}, as the runs' processes"
 
 
-def measure_floor(children: bench.Children, seconds: float, tmpdir: str, fifo_prio: int | None = None) -> dict:
+def awake_policy(extra=()) -> tuple[bool, str]:
+    """Whether the runs keep the CPUs awake (``--keep-awake``, common.awake), for the floor."""
+    from . import awake
+    extra = list(extra)
+    mode = "off"                     # teleop start's default
+    for i, a in enumerate(extra):
+        opt, _, val = a.partition("=")
+        if opt == "--keep-awake":
+            mode = val or (extra[i + 1] if i + 1 < len(extra) else "off")
+    try:
+        return awake.decide(mode)
+    except ValueError as e:
+        return False, str(e)
+
+
+def measure_floor(children: bench.Children, seconds: float, tmpdir: str, fifo_prio: int | None = None,
+                  keep_awake: bool = False) -> dict:
+    """:func:`_measure_floor`, beside the keep-awake spinners when the runs have them."""
+    if not keep_awake:
+        return _measure_floor(children, seconds, tmpdir, fifo_prio)
+    from .awake import KeepAwake
+    with KeepAwake(seconds + 60.0):
+        time.sleep(0.2)
+        return _measure_floor(children, seconds, tmpdir, fifo_prio)
+
+
+def _measure_floor(children: bench.Children, seconds: float, tmpdir: str, fifo_prio: int | None = None) -> dict:
     """The bare-loop floor (bench.py's :func:`~common.bench.measure_loops`), one process,
     ``seconds`` long; with ``fifo_prio`` the loop process runs SCHED_FIFO at that priority
     (inherited from this thread, which holds it only while the loop is started)."""
@@ -456,10 +483,12 @@ def run_soak(cfg: SoakConfig, out: Path, say=print, children: bench.Children | N
     quiet = bench.Progress(quiet=True)
     floor_cond = "load" if cfg.load else "idle"
     prio, policy = floor_policy(cfg.extra)
+    awake_on, awake_why = awake_policy(cfg.extra)
+    policy += ", keep-awake on" if awake_on else ", keep-awake off"
     try:
         with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
             say(f"soak: floor, bare 1 kHz loop, idle, {cfg.floor_s:g} s, {policy}")
-            floors["idle"] = measure_floor(children, cfg.floor_s, tmp, prio)
+            floors["idle"] = measure_floor(children, cfg.floor_s, tmp, prio, awake_on)
             say(f"  {_floor_text(floors['idle'])}")
             if cfg.load:
                 life = 2 * cfg.floor_s + cfg.runs * (run_s + RUN_OVERHEAD_S) + 30.0
@@ -468,7 +497,7 @@ def run_soak(cfg: SoakConfig, out: Path, say=print, children: bench.Children | N
                     f"they end by themselves after {life:.0f} s at the latest)")
                 time.sleep(0.3)
                 say(f"soak: floor, bare 1 kHz loop, under load, {cfg.floor_s:g} s, {policy}")
-                floors["load"] = measure_floor(children, cfg.floor_s, tmp, prio)
+                floors["load"] = measure_floor(children, cfg.floor_s, tmp, prio, awake_on)
                 say(f"  {_floor_text(floors['load'])}")
         floor_p99 = ((floors.get(floor_cond) or {}).get("lateness") or {}).get("p99_us")
         for i in range(cfg.runs):

@@ -65,8 +65,8 @@ def _survivor_wait_s(sc) -> float:
 class _Survivors:
     """After the first failure the survivors are not signalled at once: each ticks on for
     its grace ticks (its watchdogs take it to its safe state, recorded) and exits by
-    itself.  Bounded: a process that stops ticking (its summary ``meta_<name>.json`` is
-    written) or exits gives the others ``wait_s`` again (it is a loss for its peers, and in
+    itself.  Bounded: a process that stops ticking (its ``stopped`` control message, or
+    its summary ``meta_<name>.json`` when the control stream is not heard) or exits gives the others ``wait_s`` again (it is a loss for its peers, and in
     lock-step they wait for it until it has gone); once every one left has stopped ticking
     they get ``SURVIVOR_WRAPUP_S`` to finish (rerun recording) and exit; then the rest are
     stopped."""
@@ -75,8 +75,11 @@ class _Survivors:
         self.out, self.wait_s, self.launched = out, wait_s, launched_wall
         self.until = None
         self.changes = 0
+        self.stopped: set[str] = set()   # "stopped" control messages: loop over, wrap-up begun
 
     def _done_ticking(self, name) -> bool:
+        if name in self.stopped:
+            return True
         try:
             return (self.out / f"meta_{name}.json").stat().st_mtime >= self.launched
         except OSError:
@@ -195,6 +198,19 @@ def main(args) -> int:
     interrupted = False
     failed = None
     bus = sub = None
+    spinners = None
+    args.keep_awake_resolved = None
+    if args.mode == "realtime":
+        from . import awake
+        on, why = awake.decide(getattr(args, "keep_awake", "off"))
+        print(f"keep-awake: {why}", flush=True)
+        args.keep_awake_resolved = {"on": on, "why": why}
+        if on:
+            ticks = args.ticks or sc.run.ticks
+            # bounded by itself: the run, the join time, the wrap-up; stopped in the finally
+            spinners = awake.KeepAwake(ticks * sc.run.period_s + (join_timeout or 60.0) + 120.0)
+            if spinners.errors:
+                print(f"keep-awake: {'; '.join(spinners.errors)}", flush=True)
     try:
         for name in NAMES:
             cmd = _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url)
@@ -233,6 +249,8 @@ def main(args) -> int:
                         print("all three processes ready; running", flush=True)
                     elif ev["kind"] == "status":
                         status[ev["from"]] = ev
+                    elif ev["kind"] == "stopped" and ev["from"] in procs:
+                        survivors.stopped.add(ev["from"])
             now = time.monotonic()
             if status and now - last_print > 1.0 and sys.stdout.isatty() or (status and now - last_print > 5.0):
                 last_print = now
@@ -248,6 +266,10 @@ def main(args) -> int:
         print("\ninterrupted: stopping the processes", flush=True)
     finally:
         _stop(procs)
+        if spinners is not None:
+            spinners.stop()
+            if spinners.errors:
+                print(f"keep-awake: {'; '.join(spinners.errors)}", file=sys.stderr)
         if can_server is not None:
             from .canio import stop_process
             stop_process(can_server)
@@ -279,7 +301,8 @@ def main(args) -> int:
     old_int = signal.signal(signal.SIGINT, lambda *_: print(
         "\n(writing the report; it takes a few seconds)", file=sys.stderr, flush=True))
     try:
-        write_run_summary(out, args.mode, started=sorted(procs), interrupted=interrupted)
+        write_run_summary(out, args.mode, started=sorted(procs), interrupted=interrupted,
+                          keep_awake=args.keep_awake_resolved)
         from . import report
         m = report.report(out, figs=not args.no_figures)
         from .cli import _print_metrics
@@ -295,7 +318,7 @@ def main(args) -> int:
     return rc
 
 
-def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = False):
+def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = False, keep_awake=None):
     """run.json for ``teleop report``: mode, wall time and the per-process timing objects,
     and the merged record (``record.arrows``) from the per-process ones."""
     metas = {}
@@ -308,7 +331,8 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
             "wall_time_s": max((m["wall_time_s"] for m in metas.values()), default=None),
             "timing": {p: m["timing"] for p, m in metas.items()},
             "errors": {p: m["error"] for p, m in metas.items() if m.get("error")},
-            "scheduling": {p: m.get("scheduling") for p, m in metas.items()}}
+            "scheduling": {p: m.get("scheduling") for p, m in metas.items()},
+            "keep_awake": keep_awake}
     (out / "run.json").write_text(json.dumps(info, indent=1))
     rrds = [str(out / f"{p}.rrd") for p in NAMES if (out / f"{p}.rrd").exists()]
     if len(rrds) > 1:

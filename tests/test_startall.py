@@ -340,3 +340,35 @@ def test_start_except_slave_prints_its_command(start, tmp_path_factory):
     r = _compare(ref, s.out)
     assert r.returncode == 0, r.stdout + r.stderr
     _assert_no_children_left(s, [slave.pid])
+
+
+# --------------------------------------------------------------------------- survivors' wait
+class _Proc:
+    def __init__(self, rc=None):
+        self.rc = rc
+
+    def poll(self):
+        return self.rc
+
+
+def test_survivors_that_stopped_ticking_get_the_wrapup_bound_not_the_grace_bound(tmp_path, monkeypatch):
+    """A survivor whose loop is over (its ``stopped`` control message) but whose wrap-up
+    (records, summary) is still running is not stopped at the end of the grace wait; one
+    that never said so is.  Time is the test's: ``time.monotonic`` is replaced."""
+    from common import startall
+    now = [1000.0]
+    monkeypatch.setattr(startall.time, "monotonic", lambda: now[0])
+    procs = {"slave": _Proc(-9), "plant": _Proc(), "master": _Proc()}
+    s = startall._Survivors(tmp_path, 2.0, time.time())
+    assert not s.expired(procs, ("slave", -9))
+    now[0] += 2.5                       # past the grace wait, nobody said it stopped
+    assert s.expired(procs, ("slave", -9))
+    s = startall._Survivors(tmp_path, 2.0, time.time())
+    assert not s.expired(procs, ("slave", -9))
+    s.stopped |= {"plant", "master"}    # both loops over: a change, the wait restarts
+    now[0] += 2.5
+    assert not s.expired(procs, ("slave", -9))
+    now[0] += 2.5 + startall.SURVIVOR_WRAPUP_S - 1.0
+    assert not s.expired(procs, ("slave", -9))
+    now[0] += 2.0
+    assert s.expired(procs, ("slave", -9))

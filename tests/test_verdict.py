@@ -214,9 +214,12 @@ def test_frozen_process_in_real_time(tmp_path, who):
         ours = [e for e in stalls if e["process"] == "plant"]
         assert all(e["paused_ms"] >= e["stall_ms"] for e in stalls)
         assert m["host_stalls"]["count"] == len({e["stall"] for e in events if e["kind"] == "host_stall"})
-        # paused, not braked: no safety function acted around it
+        # paused, not braked: no safety function acted because of it - from the stall's start
+        # (nothing ticks while all three are stopped) until every watchdog could have fired
+        # after the resume (the longest watchdog is 100 ticks).  The host's own hiccups
+        # elsewhere in the run are not this test's business
         t0 = min(e["t_s"] for e in ours) if ours else None
-        near = [e for e in safety if t0 is not None and abs(e["t_s"] - t0) < 0.3]
+        near = [e for e in safety if t0 is not None and t0 - 0.01 <= e["t_s"] <= t0 + 0.2]
         assert ids and not near, (near, console)
         assert m["verdict"] in ("ok", "degraded", "host_stall"), m["verdict_reasons"]
     for n in ("plant", "slave", "master"):

@@ -1,0 +1,106 @@
+"""The process shell's input side (common.runtime._Input), without Zenoh: a fake
+subscription delivers messages at chosen times."""
+import time
+
+from common import schema
+from common.nodes import InputSpec
+from common import runtime
+from common.rtclock import monotonic_ns
+from common.runtime import _Input
+
+LAST_WORDS_S = getattr(runtime, "LAST_WORDS_S", 0.5)
+
+RUN = "test-run"
+
+
+class _FakeSub:
+    """Delivers (release time [ns], payload) pairs once their time has come."""
+
+    def __init__(self, items):
+        self.items = sorted(items)
+        self.recv_calls = 0
+
+    def _due(self):
+        now = monotonic_ns()
+        out = [p for t, p in self.items if t <= now]
+        self.items = [(t, p) for t, p in self.items if t > now]
+        return out
+
+    def drain(self):
+        return self._due()
+
+    def recv(self, timeout_s):
+        self.recv_calls += 1
+        end = None if timeout_s is None else monotonic_ns() + int(timeout_s * 1e9)
+        while True:
+            due = self._due()
+            if due:
+                self.items = [(0, p) for p in due[1:]] + self.items
+                return due[0]
+            if end is not None and monotonic_ns() >= end:
+                return None
+            time.sleep(0.001)
+
+
+class _Watch:
+    def __init__(self, dead=()):
+        self.dead = frozenset(dead)
+        self.reason = ""
+
+    def begin_wait(self, *a):
+        pass
+
+    def end_wait(self):
+        pass
+
+
+def _input(sub):
+    spec = InputSpec("joint_command", 0, (0.0, 0.0), 1)
+    return _Input(spec, schema.Codec(schema.JOINT_COMMAND, RUN), sub, None, max_lead=10)
+
+
+def _cmd(tick, tau):
+    return schema.Codec(schema.JOINT_COMMAND, RUN).encode(tick, tick, monotonic_ns(), tau)
+
+
+def _fields():
+    return len(schema.JOINT_COMMAND.fields)
+
+
+def test_a_departed_peers_last_message_still_counts_in_lockstep():
+    """The slave finished its run and dropped its liveliness token before its last joint
+    command (on another transport, e.g. CAN) arrived: the plant's lock-step wait must use
+    that command (age 0), not fall back to the previous one (the CI failure of 2026-12-15:
+    the last tick of a CAN run differed from the reference by one tick of command age)."""
+    n = _fields()
+    now = monotonic_ns()
+    sub = _FakeSub([(now, _cmd(0, (1.0,) * n)), (now + 100_000_000, _cmd(1, (2.0,) * n))])
+    inp = _input(sub)
+    watch = _Watch()
+    vals, age = inp.wait_for(1, 0, watch)
+    assert age == 0 and vals[0] == 1.0
+    watch.dead = frozenset({"slave"})        # token gone, the command of tick 1 in flight
+    vals, age = inp.wait_for(2, 1, watch)
+    assert age == 0 and vals[0] == 2.0
+
+
+def test_a_peer_that_died_costs_one_bounded_wait_then_its_last_values_hold():
+    """A producer that really died: the first wait after its loss lasts LAST_WORDS_S at
+    most, the following ones return at once with the last values (ageing)."""
+    n = _fields()
+    sub = _FakeSub([(monotonic_ns(), _cmd(0, (1.0,) * n))])
+    inp = _input(sub)
+    watch = _Watch()
+    assert inp.wait_for(1, 0, watch) == ((1.0,) * n, 0)
+    watch.dead = frozenset({"slave"})
+    t0 = time.monotonic()
+    vals, age = inp.wait_for(2, 1, watch)
+    first = time.monotonic() - t0
+    assert vals[0] == 1.0 and age == 1
+    calls = sub.recv_calls
+    vals, age = inp.wait_for(3, 2, watch)
+    assert vals[0] == 1.0 and age == 2
+    # the first wait after the loss is the bounded one (a sleep is never shorter than
+    # asked); the next one does not wait at all (no receive call)
+    assert first >= LAST_WORDS_S * 0.9
+    assert sub.recv_calls == calls
