@@ -141,7 +141,9 @@ def main(name: str, argv=None) -> int:
         summary = runner.run()
         t = summary["timing"]
         log(f"{name}: done, {summary['ticks']} ticks in {summary['wall_time_s']:.2f} s; "
-            f"lateness p99 {t['lateness_us'].get('p99', 0):.0f} us, compute p50 {t['compute_us'].get('p50', 0):.0f} us")
+            f"lateness p99 {t['lateness_us'].get('p99', 0):.0f} us, compute p50 {t['compute_us'].get('p50', 0):.0f} us"
+            + (f"; CPU {c['process_us_per_tick']:.0f} us per tick ({c['tick_thread_us_per_tick']:.0f} in the "
+               f"tick thread)" if (c := summary.get("cpu")) else ""))
         return 0
     except RunError as e:
         log(f"{name}: error: {e}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import resource
 import json
 import os
 import sys
@@ -56,6 +57,21 @@ LAST_WORDS_S = 0.5             # lock-step: how long the messages a departed pee
 
 class RunError(RuntimeError):
     """The run cannot continue; the message names the cause (e.g. the missing peer)."""
+
+
+def _cpu_use(start, k_end: int) -> dict:
+    """CPU time of the loop (from ``start``: thread time [ns], rusage, first tick) to now:
+    the tick thread's own, and the whole process's (Zenoh's threads included), in all and
+    per tick - the emulator's own load, less noisy than any wall-clock figure."""
+    th0, ru0, k0 = start
+    th = time.thread_time_ns() - th0
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    proc = (ru.ru_utime - ru0.ru_utime) + (ru.ru_stime - ru0.ru_stime)
+    n = max(1, k_end - k0 + 1)
+    return {"ticks": n, "tick_thread_s": th / 1e9, "process_s": proc,
+            "tick_thread_us_per_tick": th / 1e3 / n, "process_us_per_tick": proc * 1e6 / n,
+            "voluntary_switches": ru.ru_nvcsw - ru0.ru_nvcsw,
+            "involuntary_switches": ru.ru_nivcsw - ru0.ru_nivcsw}
 
 
 class _Input:
@@ -614,6 +630,7 @@ class ProcessRunner:
         # counted in the summary)
         self._steal_sample()
         gc_was_enabled = gc.isenabled()
+        cpu0 = None
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -623,6 +640,7 @@ class ProcessRunner:
             else:
                 timer.wait(node.first)
             t_start = time.perf_counter()       # the run's wall time starts at the epoch
+            cpu0 = (time.thread_time_ns(), resource.getrusage(resource.RUSAGE_SELF), k)
             for k in range(node.first, node.last + 1):
                 late = timer.wait(k) if realtime else 0
                 if realtime:
@@ -736,6 +754,8 @@ class ProcessRunner:
             # the loop is over: the wrap-up (records, summary, rerun export) must not run at
             # real-time priority while the peers may still be ticking on these two cores
             drop_rt()
+            if cpu0 is not None:
+                self._cpu = _cpu_use(cpu0, k)
             # the loop is over (teleop start gives the wrap-up its own, longer bound)
             try:
                 self._ctl("stopped", ok=error is None, error=error, tick=k)
@@ -825,6 +845,7 @@ class ProcessRunner:
                 "gc_collected_after_run": getattr(self, "gc_collected", None),
                 "recording": getattr(self, "recording", None),
                 "pid": os.getpid(),
+                "cpu": getattr(self, "_cpu", None),
                 "scheduling": {**getattr(self, "_sched_desc", describe_scheduling()), **self.sched}, "timing": timing}
 
     def close(self):

@@ -113,6 +113,9 @@ def summarize_run(run_dir: Path, rc, floor_p99_us=None, name: str | None = None)
                     "lateness_max_us": _num(lat.get("max")), "overruns": _num(t.get("overruns")),
                     "missed_cycles": _num(t.get("missed_cycles")), "host_stalls": _num(t.get("host_stalls")),
                     "p99_vs_floor_p99": bench.ratio(lat.get("p99"), floor_p99_us)}
+        cpu = (_read_json(run_dir / f"meta_{p}.json") or {}).get("cpu") or {}
+        procs[p]["cpu_us_per_tick"] = _num(cpu.get("process_us_per_tick"))
+        procs[p]["tick_thread_cpu_us_per_tick"] = _num(cpu.get("tick_thread_us_per_tick"))
         for link, i in sorted((t.get("inputs") or {}).items()):
             links[link] = {"receiver": p, "fresh_input_rate": _num((i or {}).get("fresh_input_rate"))}
     fresh = [(l["fresh_input_rate"], k) for k, l in links.items() if l["fresh_input_rate"] is not None]
@@ -167,7 +170,8 @@ def metric_paths(rows: list[dict]) -> list[tuple[str, tuple]]:
     for key, label in (("lateness_p50_us", "lateness p50 µs"), ("lateness_p99_us", "lateness p99 µs"),
                        ("lateness_max_us", "lateness max µs"), ("p99_vs_floor_p99", "p99 / floor p99"),
                        ("overruns", "overruns"), ("missed_cycles", "missed cycles"),
-                       ("host_stalls", "host stalls")):
+                       ("host_stalls", "host stalls"), ("cpu_us_per_tick", "CPU µs per tick"),
+                       ("tick_thread_cpu_us_per_tick", "tick-thread CPU µs per tick")):
         out += [(f"{p} {label}", ("processes", p, key)) for p in procs]
     out += [("force_err_rms_n", ("force_err_rms_n",)), ("pos_err_rms_mm", ("pos_err_rms_mm",))]
     return out

@@ -2,6 +2,8 @@
 subscription delivers messages at chosen times."""
 import time
 
+import pytest
+
 from common import schema
 from common.nodes import InputSpec
 from common import runtime
@@ -104,3 +106,20 @@ def test_a_peer_that_died_costs_one_bounded_wait_then_its_last_values_hold():
     # asked); the next one does not wait at all (no receive call)
     assert first >= LAST_WORDS_S * 0.9
     assert sub.recv_calls == calls
+
+
+def test_cpu_use_counts_the_loop_thread_within_the_process_and_per_tick():
+    """The summary's ``cpu`` figure: the tick thread's CPU time is part of the process's,
+    and the per-tick values are the totals over the ticks run (first..last inclusive)."""
+    import resource
+    start = (time.thread_time_ns(), resource.getrusage(resource.RUSAGE_SELF), 10)
+    x = 0
+    t_end = time.thread_time() + 0.05          # 50 ms of this thread's own CPU
+    while time.thread_time() < t_end:
+        x += 1
+    c = runtime._cpu_use(start, 109)
+    assert c["ticks"] == 100
+    assert c["tick_thread_s"] >= 0.05
+    assert c["process_s"] >= c["tick_thread_s"] - 0.005      # rusage ticks are coarser
+    assert c["tick_thread_us_per_tick"] == pytest.approx(c["tick_thread_s"] * 1e6 / 100, rel=1e-12)
+    assert c["process_us_per_tick"] == pytest.approx(c["process_s"] * 1e6 / 100, rel=1e-12)
