@@ -55,10 +55,23 @@ def _reap(procs, timeout=60.0):
             p.wait()
 
 
-def _wait_records(path: Path, min_bytes: int, timeout=60.0, proc=None) -> bool:
+def _wait_records(path: Path, min_bytes: int, timeout=60.0, proc=None, console: Path | None = None,
+                  running_s: float | None = None) -> bool:
+    """Wait until ``path`` holds ``min_bytes`` - or, with ``console``, until ``running_s``
+    seconds after ``teleop start`` printed that the run is running (a record writer is a
+    low-priority process: on a loaded machine its file may grow long after the ticks)."""
     end = time.monotonic() + timeout
+    since = None
     while time.monotonic() < end:
         if path.exists() and path.stat().st_size >= min_bytes:
+            return True
+        if console is not None and since is None:
+            try:
+                if "processes ready; running" in console.read_text(errors="replace"):
+                    since = time.monotonic()
+            except OSError:
+                pass
+        if since is not None and time.monotonic() - since >= running_s:
             return True
         if proc is not None and proc.poll() is not None:
             return False
@@ -196,7 +209,8 @@ def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 3000
     t_kill = None
     pids: dict[str, int] = {}
     try:
-        ok = _wait_records(out / f"record_{victim}.arrows", 400_000, proc=start)
+        ok = _wait_records(out / f"record_{victim}.arrows", 400_000, proc=start, console=out / "start.log",
+                           running_s=min(3.0, 0.25 * ticks * config.load(sc_path).run.period_s))
         for n in NAMES:
             if (pid := _emulator_pid(start.pid, n, run_id)) is not None:
                 pids[n] = pid
