@@ -345,7 +345,19 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
     if len(parts) == len(NAMES):
         import pyarrow as pa
         from .record import merge_on_tick, read_table
-        tabs = [read_table(p)[0] for p in parts]
+        tabs = []
+        for p in parts:
+            # a record writer (common.ring) finishes after its producer: give it a moment
+            end = time.monotonic() + 5.0
+            while True:
+                try:
+                    tabs.append(read_table(p)[0])
+                    break
+                except ValueError as e:
+                    if time.monotonic() > end:
+                        print(f"start: no merged record: {e}", file=sys.stderr)
+                        return
+                    time.sleep(0.1)
         merged = merge_on_tick(tabs)
         with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:
             w.write_table(merged, max_chunksize=100)

@@ -372,3 +372,19 @@ def test_survivors_that_stopped_ticking_get_the_wrapup_bound_not_the_grace_bound
     assert not s.expired(procs, ("slave", -9))
     now[0] += 2.0
     assert s.expired(procs, ("slave", -9))
+
+
+def test_run_summary_survives_a_record_part_that_is_not_written_yet(tmp_path, capsys, monkeypatch):
+    """A run stopped before a record writer wrote its stream header (SIGTERM at start-up):
+    run.json is still written, no merged record is made, and the reason is printed - no
+    traceback (seen in the netns SIGTERM test on a loaded machine)."""
+    from common import startall
+    monkeypatch.setattr(startall.time, "sleep", lambda s: None)
+    clock = iter(range(0, 10_000))
+    monkeypatch.setattr(startall.time, "monotonic", lambda: float(next(clock)))
+    for n in NAMES:
+        (tmp_path / f"record_{n}.arrows").write_bytes(b"")
+    startall.write_run_summary(tmp_path, "realtime", started=list(NAMES), interrupted=True)
+    assert json.loads((tmp_path / "run.json").read_text())["interrupted"] is True
+    assert not (tmp_path / "record.arrows").exists()
+    assert "no merged record" in capsys.readouterr().err
