@@ -86,14 +86,23 @@ def main(name: str, argv=None) -> int:
         # lock-step runs as fast as the machine allows: at real-time priority its three busy
         # processes would starve everything else (the record writers, the user's shell)
         rt_mode = "off"
-    try:
-        # before the Zenoh session exists: its runtime threads inherit the policy
-        sched.update(rtclock.apply_rt(rt_mode, name, args.sched_fifo or None))
-    except rtclock.RtError as e:
-        log(f"{name}: error: {e}")
+    def apply_rt() -> bool:
+        try:
+            sched.update(rtclock.apply_rt(rt_mode, name, args.sched_fifo or None))
+        except rtclock.RtError as e:
+            log(f"{name}: error: {e}")
+            return False
+        if sched.get("warning"):
+            log(f"WARNING {sched['warning']}")
+        return True
+
+    # before the Zenoh session exists: its runtime threads inherit the policy.
+    # TELEOP_ZENOH_FIFO=0 (A/B measurements only): after it, so that Zenoh's threads keep
+    # the default policy and only the tick thread (and later threads) run SCHED_FIFO
+    zenoh_fifo = os.environ.get("TELEOP_ZENOH_FIFO", "1") != "0"
+    sched["zenoh_threads_fifo"] = zenoh_fifo and rt_mode != "off"
+    if zenoh_fifo and not apply_rt():
         return 2
-    if sched.get("warning"):
-        log(f"WARNING {sched['warning']}")
     if args.cpu:
         sched["cpu_affinity"] = rtclock.set_cpu_affinity([int(c) for c in args.cpu.split(",")])
     from .nodes import NAMES, make_node
@@ -133,6 +142,8 @@ def main(name: str, argv=None) -> int:
             sched["joint_io"] = f"{args.joint_io} {args.can_channel or ''}".strip()
         bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote,
                        **(sec.mesh_kwargs(name) if sec else {}))
+        if not zenoh_fifo and not apply_rt():
+            return 2
         node = make_node(name, build(sc))
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer,
