@@ -67,20 +67,14 @@ Interfaces: ``virtual`` (python-can, one process), ``socketcan`` (``vcan0``), ``
 (python-can-remote: :func:`serve` hosts a virtual bus on 127.0.0.1:PORT, clients
 ``can.Bus(interface='remote', channel='ws://127.0.0.1:PORT/')``).  Never ``udp_multicast``.
 
-CLI::
-
-    python -m common.canio serve --port P --channel NAME     # remote stand-in server
-    python -m common.canio rtt [--ticks N] [--frame-time]    # tick round trip via the server
-    python -m common.canio load [--bitrate B] [--joints 2] [--rate-hz 1000]
+The remote stand-in's server and the command line (serve, rtt, load) are in
+``harness.canserver``.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import deque
@@ -99,8 +93,6 @@ __all__ = [
     "crc15", "frame_bits", "frame_bits_bounds", "bus_load",
     "CanJointBus", "CanPublication", "CanSubscription",
     "socketcan_available", "resolve_joint_io", "open_can_bus", "open_joint_bus",
-    "free_port", "remote_url", "serve", "start_server_thread", "start_server_process",
-    "stop_process",
 ]
 
 DBC_PATH = Path(__file__).with_name("joint_io.dbc")
@@ -1004,7 +996,7 @@ def open_joint_bus(joint_io: str, role: str, run_id: str, channel: str | None = 
     elif kind == "remote":
         if not channel or "://" not in channel:
             raise ValueError("--joint-io remote/can needs --can-channel ws://127.0.0.1:PORT/ "
-                             "(start the server with: python -m common.canio serve --port PORT)")
+                             "(start the server with: python -m harness.canserver serve --port PORT)")
     else:
         channel = channel or f"teleop-{run_id}"
     return CanJointBus(role, run_id, interface=kind, channel=channel, params=params, **kw)
@@ -1017,239 +1009,3 @@ def _check_loopback_url(url: str):
     host = urlparse(url if "://" in url else "ws://" + url).hostname or ""
     if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
         raise ValueError(f"remote CAN URL {url!r} is not loopback (use ws://127.0.0.1:PORT/)")
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def remote_url(port: int, host: str = "127.0.0.1") -> str:
-    return f"ws://{host}:{int(port)}/"
-
-
-def _check_host(host: str):
-    if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
-        raise ValueError(f"the remote CAN server must bind a loopback address, not {host!r}")
-
-
-def serve(port: int, channel: str, host: str = "127.0.0.1", *, ready=None,
-          parent_pid: int | None = None):
-    """Host a python-can virtual bus ``channel`` for remote clients on ``host:port``
-    (loopback only; timestamps preserved).  Blocks until interrupted (SIGINT/SIGTERM) or,
-    with ``parent_pid``, until that process is gone.  ``ready(port)`` is called once
-    listening (port 0 picks a free one)."""
-    server = make_server(port, channel, host)
-    if parent_pid:
-        def _watch_parent():
-            if os.getppid() != parent_pid:
-                raise KeyboardInterrupt
-        server.service_actions = _watch_parent     # called by serve_forever every poll
-    try:
-        if ready is not None:
-            ready(server.server_port)
-        server.serve_forever(poll_interval=0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
-
-
-def make_server(port: int, channel: str, host: str = "127.0.0.1"):
-    """An unstarted ``can_remote.RemoteServer`` hosting virtual bus ``channel``."""
-    _check_host(host)
-    from can_remote import RemoteServer
-    return RemoteServer(host, int(port), interface="virtual", channel=channel,
-                        preserve_timestamps=True, receive_own_messages=False)
-
-
-def start_server_thread(port: int = 0, channel: str = "teleop-joint-io", host: str = "127.0.0.1"):
-    """(server, thread, url): the remote server in a daemon thread of this process (for
-    tests); stop with ``server.shutdown(); server.server_close()``."""
-    server = make_server(port, channel, host)
-    t = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
-                         daemon=True, name="can-remote-server")
-    t.start()
-    return server, t, remote_url(server.server_port, host)
-
-
-def start_server_process(port: int = 0, channel: str = "teleop-joint-io", *,
-                         python: str = sys.executable, cwd: str | None = None,
-                         timeout_s: float = 20.0, log=None) -> tuple[subprocess.Popen, str]:
-    """Start ``python -m common.canio serve`` and wait until it listens.  Returns (process,
-    ws URL).  ``port=0``: the server picks a free port and reports it.  Stop it with
-    :func:`stop_process`."""
-    cwd = cwd or str(Path(__file__).resolve().parent.parent)
-    proc = subprocess.Popen([python, "-m", "common.canio", "serve", "--port", str(port),
-                             "--channel", channel, "--parent-pid", str(os.getpid())], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=log if log is not None else subprocess.DEVNULL, text=True)
-    line = _readline_timeout(proc, timeout_s)
-    if not line.startswith("ready "):
-        stop_process(proc)
-        raise RuntimeError(f"CAN remote server did not start (said {line!r})")
-    return proc, line.split()[1]
-
-
-def _readline_timeout(proc: subprocess.Popen, timeout_s: float) -> str:
-    out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(proc.stdout.readline()), daemon=True)
-    t.start()
-    t.join(timeout_s)
-    return out[0].strip() if out else ""
-
-
-def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
-    """Terminate one child we started (by its handle / PID) and reap it."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout_s)
-    for f in (proc.stdout, proc.stdin, proc.stderr):
-        if f is not None:
-            try:
-                f.close()
-            except Exception:
-                pass
-    return proc.returncode
-
-
-# =========================================================================== CLI
-
-def _echo_main(url: str, run_id: str, ticks: int, params: CanParams):
-    """The slave side of ``rtt``: echo every state tick as a command tick (values = q)."""
-    b = CanJointBus("slave", run_id, interface="remote", channel=url, params=params)
-    sub = b.subscriber(KEY_STATE, depth=4096)
-    pub = b.publisher(KEY_COMMAND)
-    codec = schema.Codec(schema.JOINT_STATE, run_id)
-    out = schema.Codec(schema.JOINT_COMMAND, run_id)
-    try:
-        while not pub.matching:
-            sleep_until_ns(monotonic_ns() + 1_000_000)
-        for _ in range(ticks):
-            raw = sub.recv(30.0)
-            if raw is None:
-                return 3
-            d = codec.decode(raw)
-            pub(out.encode(d.tick, d.seq, d.send_ns, (d.values[0] * 1e-3, d.values[1] * 1e-3)))
-        return 0
-    finally:
-        b.close()
-
-
-def _rtt_main(args) -> int:
-    import statistics
-    params = CanParams(emulate_frame_time=args.frame_time, bitrate_bps=args.bitrate)
-    run_id = f"rtt{os.getpid()}"
-    server, url = start_server_process(args.port, f"rtt-{run_id}")
-    echo = subprocess.Popen([sys.executable, "-m", "common.canio", "_echo", "--url", url,
-                             "--run-id", run_id, "--ticks", str(args.ticks + args.warmup),
-                             "--bitrate", str(args.bitrate)] + (["--frame-time"] if args.frame_time else []),
-                            cwd=str(Path(__file__).resolve().parent.parent))
-    b = None
-    try:
-        b = CanJointBus("plant", run_id, interface="remote", channel=url, params=params)
-        pub, sub = b.publisher(KEY_STATE), b.subscriber(KEY_COMMAND, depth=4096)
-        st = schema.Codec(schema.JOINT_STATE, run_id)
-        end = time.monotonic() + 20
-        while not pub.matching:
-            if time.monotonic() > end:
-                print("echo process did not join", file=sys.stderr)
-                return 3
-            sleep_until_ns(monotonic_ns() + 1_000_000)
-        rtts, lat = [], []
-        cmd = schema.Codec(schema.JOINT_COMMAND, run_id)
-        for k in range(args.ticks + args.warmup):
-            t0 = monotonic_ns()
-            pub(st.encode(k, k, t0, (0.1 + 1e-4 * k, -0.2, 0.0)))
-            raw = sub.recv(5.0)
-            t1 = monotonic_ns()
-            if raw is None:
-                print(f"no reply for tick {k}", file=sys.stderr)
-                return 3
-            d = cmd.decode(raw)
-            if d.tick != k:
-                print(f"reply for tick {d.tick}, expected {k}", file=sys.stderr)
-                return 3
-            if k >= args.warmup:
-                rtts.append((t1 - t0) / 1e3)
-            if args.period_us:
-                sleep_until_ns(t0 + args.period_us * 1000)
-        rtts.sort()
-        q = lambda p: rtts[min(len(rtts) - 1, int(p / 100 * len(rtts)))]  # noqa: E731
-        print(f"CAN tick round trip via python-can-remote ({url}, 2 status + 2 command frames, "
-              f"{len(rtts)} ticks{', emulated frame time at %d bit/s' % args.bitrate if args.frame_time else ''}): "
-              f"median {statistics.median(rtts):.0f} us, p90 {q(90):.0f} us, p99 {q(99):.0f} us, "
-              f"max {rtts[-1]:.0f} us")
-        print(f"counts: { {k: v for k, v in b.counts.items() if v} }")
-        return 0
-    finally:
-        if b is not None:
-            b.close()
-        try:
-            echo.wait(10)
-        except subprocess.TimeoutExpired:
-            stop_process(echo)
-        stop_process(server)
-
-
-def _load_main(args) -> int:
-    r = bus_load(2 * args.joints, 1.0 / args.rate_hz, args.bitrate)
-    print(f"{2 * args.joints} frames per tick at {args.rate_hz:g} Hz = {r['frames_per_s']:.0f} frames/s; "
-          f"at {args.bitrate / 1e3:g} kbit/s: load {100 * r['load']['best']:.1f} % (111 bits/frame) to "
-          f"{100 * r['load']['worst']:.1f} % (135 bits/frame); one tick's frames occupy "
-          f"{r['tick_wire_time_us']['best']:.0f}-{r['tick_wire_time_us']['worst']:.0f} us")
-    return 0
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m common.canio", description=__doc__.split("\n")[0])
-    sp = p.add_subparsers(dest="cmd", required=True)
-    s = sp.add_parser("serve", help="host a python-can virtual bus for remote clients (loopback)")
-    s.add_argument("--port", type=int, default=0, help="TCP port (0: pick a free one; printed)")
-    s.add_argument("--channel", default="teleop-joint-io", help="virtual bus channel name")
-    s.add_argument("--host", default="127.0.0.1", help="loopback address to bind")
-    s.add_argument("--parent-pid", type=int, default=0,
-                   help="exit when this process (the one that started the server) is gone")
-    r = sp.add_parser("rtt", help="tick round trip through a remote server subprocess")
-    r.add_argument("--port", type=int, default=0)
-    r.add_argument("--ticks", type=int, default=2000)
-    r.add_argument("--warmup", type=int, default=100)
-    r.add_argument("--period-us", type=int, default=1000, help="pace ticks (0: back to back)")
-    r.add_argument("--bitrate", type=int, default=1_000_000)
-    r.add_argument("--frame-time", action="store_true", help="emulate the frame time")
-    e = sp.add_parser("_echo")
-    e.add_argument("--url", required=True)
-    e.add_argument("--run-id", required=True)
-    e.add_argument("--ticks", type=int, required=True)
-    e.add_argument("--bitrate", type=int, default=1_000_000)
-    e.add_argument("--frame-time", action="store_true")
-    lo = sp.add_parser("load", help="bus load of the joint I/O")
-    lo.add_argument("--bitrate", type=int, default=1_000_000)
-    lo.add_argument("--joints", type=int, default=2)
-    lo.add_argument("--rate-hz", type=float, default=1000.0)
-    args = p.parse_args(argv)
-    if args.cmd == "serve":
-        import signal
-        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-        try:
-            serve(args.port, args.channel, args.host, parent_pid=args.parent_pid or None,
-                  ready=lambda port: print(f"ready {remote_url(port, args.host)} pid {os.getpid()}",
-                                           flush=True))
-        except (ValueError, OSError) as exc:
-            print(f"error: {exc}", flush=True)
-            return 2
-        return 0
-    if args.cmd == "_echo":
-        return _echo_main(args.url, args.run_id, args.ticks,
-                          CanParams(emulate_frame_time=args.frame_time, bitrate_bps=args.bitrate))
-    if args.cmd == "rtt":
-        return _rtt_main(args)
-    return _load_main(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

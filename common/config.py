@@ -8,11 +8,14 @@ the key names.  ``scenarios/paper.toml`` documents every key.
 """
 from __future__ import annotations
 
+import argparse
 import math
 from pathlib import Path
 from typing import Annotated, Literal
 
 import msgspec
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -417,3 +420,19 @@ def replace(sc: Scenario, **sections) -> Scenario:
     for k, v in sections.items():
         d[k] = msgspec.to_builtins(v)
     return msgspec.convert(d, type=Scenario)
+
+
+def with_ticks(sc: Scenario, ticks: int) -> Scenario:
+    """The scenario shortened (or lengthened) to ``ticks`` ticks of its period."""
+    return replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+
+
+def positive_int(text: str) -> int:
+    """argparse type of ``--ticks``: an integer >= 1 (argparse names the option)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (>= 1), got {text!r}")
+    return v

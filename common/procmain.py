@@ -1,5 +1,8 @@
 """Command line of one emulator process: ``python -m plant_proc|slave_proc|master_proc``.
 
+Each process package's ``__main__`` calls :func:`main` with its node class (the node
+owns the process's maths and safety logic; this module only wires it to the runtime).
+
     python -m slave_proc --scenario scenarios/paper.toml --run-id demo --out runs/demo \\
         [--mode lockstep|realtime] [--transport unixsock|tcp] [--endpoint NAME=ENDPOINT ...]
         [--peer-timeout S] [--join-timeout S] [--sched-fifo PRIO] [--cpu N[,M]]
@@ -17,7 +20,7 @@ import sys
 from pathlib import Path
 
 from . import config, rtclock
-from .cli import DEFAULT_SCENARIO, positive_int
+from .config import DEFAULT_SCENARIO, positive_int
 
 
 def parse(name: str, argv=None):
@@ -63,14 +66,15 @@ def parse(name: str, argv=None):
     return p.parse_args(argv)
 
 
-def main(name: str, argv=None) -> int:
+def main(node_class, argv=None) -> int:
+    """Run the process of ``node_class`` (a ``common.nodes.Node`` built from the scenario)."""
+    name = node_class.name
     args = parse(name, argv)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     try:
         sc = config.load(args.scenario)
         if args.ticks:
-            import msgspec
-            sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=args.ticks * sc.run.period_s))
+            sc = config.with_ticks(sc, args.ticks)
     except config.ScenarioError as e:
         log(f"{name}: error: {e}")
         return 2
@@ -96,9 +100,8 @@ def main(name: str, argv=None) -> int:
         log(f"WARNING {sched['warning']}")
     if args.cpu:
         sched["cpu_affinity"] = rtclock.set_cpu_affinity([int(c) for c in args.cpu.split(",")])
-    from .nodes import NAMES, make_node
+    from .nodes import NAMES
     from .runtime import ProcessRunner, RunError
-    from .system import build
     from .transport import Bus, endpoints_document, run_endpoints, write_endpoints_file
     sec = None
     if args.secure:
@@ -133,7 +136,7 @@ def main(name: str, argv=None) -> int:
             sched["joint_io"] = f"{args.joint_io} {args.can_channel or ''}".strip()
         bus = Bus.mesh(args.run_id, name, NAMES, endpoints=eps, allow_remote=args.allow_remote,
                        **(sec.mesh_kwargs(name) if sec else {}))
-        node = make_node(name, build(sc))
+        node = node_class(sc)
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer,
                                link_buses=link_buses, host_stall=args.host_stall)

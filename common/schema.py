@@ -65,6 +65,40 @@ SLAVE_FEEDBACK = _mt(4, "slave_feedback", [("lambda_hat_n", 1e6), ("jhat_0", 1.0
                                            ("xd_s_m_s_1", 1e3), ("slave_safe", 1.0)])
 # slave_safe: 1.0 while the slave is frozen in its safe state (plant braked, joint state lost,
 # protective stop): the values are its last ones, and the master stops rendering force
+
+
+class MasterCommand(NamedTuple):
+    """master -> slave (wire: MASTER_COMMAND, fields x_m_m_*, xd_m_m_s_*, lambda_sd_n)."""
+    x_m: tuple[float, float]   # master tip position [m] (the slave's desired position)
+    xd_m: tuple[float, float]  # master tip velocity [m/s]
+    lambda_sd: float           # desired contact force [N]
+
+    def values(self) -> tuple[float, ...]:
+        """The payload, in the order of ``MASTER_COMMAND.fields``."""
+        return self.x_m + self.xd_m + (self.lambda_sd,)
+
+    @classmethod
+    def from_values(cls, v) -> MasterCommand:
+        return cls((v[0], v[1]), (v[2], v[3]), v[4])
+
+
+class SlaveFeedback(NamedTuple):
+    """slave -> master (wire: SLAVE_FEEDBACK, fields lambda_hat_n, jhat_*, x_s_m_*,
+    xd_s_m_s_*, slave_safe)."""
+    lambda_hat: float          # estimated contact force [N]
+    jhat: tuple[float, float]  # estimated unit surface normal
+    x_s: tuple[float, float]   # slave tip position from the measured q [m]
+    xd_s: tuple[float, float]  # slave tip velocity from the observer [m/s]
+    slave_safe: float = 0.0    # 1.0 while the slave is in its safe state (see above)
+
+    def values(self) -> tuple[float, ...]:
+        """The payload, in the order of ``SLAVE_FEEDBACK.fields``."""
+        return (self.lambda_hat,) + self.jhat + self.x_s + self.xd_s + (self.slave_safe,)
+
+    @classmethod
+    def from_values(cls, v) -> SlaveFeedback:
+        return cls(v[0], (v[1], v[2]), (v[3], v[4]), (v[5], v[6]), v[7])
+
 GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_rad_s_0", 1e5),
                                        ("qd_rad_s_1", 1e5), ("lambda_s_n", 1e7), ("phi_m", 1e3),
                                        ("contact", 1.0)])

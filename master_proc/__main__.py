@@ -1,8 +1,10 @@
 from common.procmain import main
 
+from .node import MasterNode
 
-def run():
-    return main("master")
+
+def run(argv=None):
+    return main(MasterNode, argv)
 
 
 if __name__ == "__main__":

@@ -32,9 +32,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from common.linalg import Vec, solve
+from common.linalg import Vec
 from common.trajectory import DesiredForce, make_path
-from slave_proc.controller import MasterCommand, SlaveFeedback
+from common.schema import MasterCommand, SlaveFeedback
 
 
 class MasterState(NamedTuple):

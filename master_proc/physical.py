@@ -58,7 +58,7 @@ from typing import NamedTuple
 
 from common.linalg import Vec
 from common.trajectory import DesiredForce, make_path
-from slave_proc.controller import MasterCommand, SlaveFeedback
+from common.schema import MasterCommand, SlaveFeedback
 
 from .master import IdealMaster, bayo_avello_step, human_intent, master_command, virtual_surface
 

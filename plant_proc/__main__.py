@@ -1,8 +1,10 @@
 from common.procmain import main
 
+from .node import PlantNode
 
-def run():
-    return main("plant")
+
+def run(argv=None):
+    return main(PlantNode, argv)
 
 
 if __name__ == "__main__":

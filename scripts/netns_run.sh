@@ -12,4 +12,4 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 "$root/scripts/bootstrap.sh"
-exec "$root/.venv/bin/python" -m common.netns "$@"
+exec "$root/.venv/bin/python" -m harness.netns "$@"

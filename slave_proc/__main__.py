@@ -1,8 +1,10 @@
 from common.procmain import main
 
+from .node import SlaveNode
 
-def run():
-    return main("slave")
+
+def run(argv=None):
+    return main(SlaveNode, argv)
 
 
 if __name__ == "__main__":

@@ -23,22 +23,10 @@ import math
 from typing import NamedTuple
 
 from common.linalg import Vec
+from common.schema import MasterCommand, SlaveFeedback
 
 from .estimator import GradientEstimator
 from .observer import GPIObserver, ObserverState
-
-
-class MasterCommand(NamedTuple):
-    x_m: Vec          # master tip position [m] (the slave's desired position)
-    xd_m: Vec         # master tip velocity [m/s]
-    lambda_sd: float  # desired contact force [N]
-
-
-class SlaveFeedback(NamedTuple):
-    lambda_hat: float  # estimated contact force [N]
-    jhat: Vec          # estimated unit surface normal
-    x_s: Vec           # slave tip position from the measured q [m]
-    xd_s: Vec          # slave tip velocity from the observer [m/s]
 
 
 class SlaveState(NamedTuple):

@@ -453,7 +453,8 @@ def test_tls_security_refuses_plain_endpoints(short_tmp):
 _DRIVER = r"""
 import sys
 sys.path.insert(0, {root!r})
-from common import procmain, security, transport
+import importlib
+from common import security, transport
 _mesh = transport.Bus.mesh.__func__
 
 def mesh(cls, run_id, me, names, run_dir_or_tmp=None, **kw):
@@ -465,12 +466,12 @@ def mesh(cls, run_id, me, names, run_dir_or_tmp=None, **kw):
     return bus
 
 transport.Bus.mesh = classmethod(mesh)
-sys.exit(procmain.main({name!r}, {argv!r}))
+sys.exit(importlib.import_module({name!r} + "_proc.__main__").run({argv!r}))
 """
 
 
 def test_secure_three_process_run_completes(short_tmp):
-    """The three real processes (common.procmain) under usrpwd + ACL, wired the way the
+    """The three real processes (their ``__main__``, common.procmain) under usrpwd + ACL, wired the way the
     final --secure flag would be (Bus.mesh gets mesh_kwargs): a short lock-step run ends
     normally, so the policy lets the handshake, liveliness and every stream through."""
     run, out = _run_id("p"), short_tmp / "run"

@@ -5,10 +5,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common import config, faults, sim
-from common.nodes import SlaveNode
+from common import config
+from common.initial import initial_conditions
 from common.record import read_table, to_arrays
-from common.system import build
+from harness import faults, sim
+from master_proc.node import MasterNode
+from slave_proc.node import SlaveNode
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -36,10 +38,10 @@ def test_slave_freezes_when_the_plant_brakes_and_stays_finite_for_5_s(tmp_path):
 def test_single_tick_freeze_on_the_plant_flag_and_resume():
     """One node, hand-driven: a joint state with plant_safe = 1 freezes the next tick (same
     state, same feedback, no joint command); a fresh state with the flag clear resumes."""
-    s = build(config.load(PAPER))
-    n = SlaveNode(s)
-    q0, mc0, _, _ = s.initial_messages()
-    mc = tuple(mc0.x_m) + tuple(mc0.xd_m) + (mc0.lambda_sd,)
+    sc = config.load(PAPER)
+    n = SlaveNode(sc)
+    ic = initial_conditions(sc)
+    q0, mc = ic.joint_state, ic.master_command.values()
     ok = {"joint_state": 0, "master_command": 0}
     outs, _ = n.tick(0, {"joint_state": tuple(q0) + (0.0,), "master_command": mc}, ok)
     assert "joint_command" in outs
@@ -72,13 +74,11 @@ def test_diverging_slave_freezes_after_its_protective_stop(tmp_path):
 def test_master_stops_rendering_on_the_slave_safe_flag():
     """One master tick with fresh feedback flagged slave_safe: force rendering stops (its
     record flag set) exactly as when the feedback is lost; unflagged, it renders."""
-    from common.nodes import MasterNode
-    s = build(config.load(PAPER))
-    fb = SlaveNode(s).inputs and s.initial_messages()[3]
-    vals = (fb.lambda_hat,) + tuple(fb.jhat) + tuple(fb.x_s) + tuple(fb.xd_s)
+    sc = config.load(PAPER)
+    vals = initial_conditions(sc).slave_feedback.values()[:-1]
     rows = {}
     for safe in (0.0, 1.0):
-        m = MasterNode(s)
+        m = MasterNode(sc)
         m.tick(0, {}, {})
         _, row = m.tick(1, {"slave_feedback": vals + (safe,)}, {"slave_feedback": 0})
         rows[safe] = row[-2]                  # master_feedback_lost

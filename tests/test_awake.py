@@ -1,4 +1,4 @@
-"""common.awake: the keep-awake spinners (their policy, their scheduling, that they end by
+"""harness.awake: the keep-awake spinners (their policy, their scheduling, that they end by
 themselves) and ``teleop start --keep-awake`` (recorded in run.json, none left behind)."""
 import os
 import signal
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from common import awake
+from harness import awake
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,12 +49,12 @@ def test_spinners_run_sched_idle_one_per_cpu_and_stop():
 
 
 def test_a_spinner_ends_by_itself_after_its_time_and_when_its_parent_dies(tmp_path):
-    t = subprocess.run([sys.executable, "-m", "common.awake", "--cpu", str(awake.cpus()[0]),
+    t = subprocess.run([sys.executable, "-m", "harness.awake", "--cpu", str(awake.cpus()[0]),
                         "--seconds", "0.3"], cwd=ROOT, timeout=30)
     assert t.returncode == 0
     # a parent that starts a spinner for 60 s and is then killed: the spinner goes too
     code = ("import subprocess,sys,time;"
-            f"p=subprocess.Popen([sys.executable,'-m','common.awake','--cpu','{awake.cpus()[0]}','--seconds','60']);"
+            f"p=subprocess.Popen([sys.executable,'-m','harness.awake','--cpu','{awake.cpus()[0]}','--seconds','60']);"
             "print(p.pid,flush=True);time.sleep(60)")
     parent = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
                               text=True, start_new_session=True)

@@ -1,4 +1,4 @@
-"""Tests of common.bench (``teleop bench``).
+"""Tests of harness.bench (``teleop bench``).
 
 Only structure and arithmetic are asserted, never a timing: the percentile object against
 numpy within HDR precision, the ratios, the bench.json schema on synthetic input, the
@@ -15,8 +15,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from common import bench  # noqa: E402
-from common.bench import LATENCY_KEYS  # noqa: E402
+from harness import bench  # noqa: E402
+from harness.bench import LATENCY_KEYS  # noqa: E402
 
 HDR_REL = 2e-3        # 3 significant digits: a reported value is within 1/1000 above the sample
 

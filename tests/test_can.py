@@ -17,6 +17,7 @@ import can
 import pytest
 
 from common import canio, schema
+from harness import canserver
 from common.rtclock import monotonic_ns
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -320,7 +321,7 @@ def test_api_checks():
     with pytest.raises(ValueError):
         canio.open_can_bus("remote", "ws://10.0.0.1:1234/")
     with pytest.raises(ValueError):
-        canio.make_server(0, "x", host="0.0.0.0")
+        canserver.make_server(0, "x", host="0.0.0.0")
     with pytest.raises(ValueError):
         canio.CanParams(counts_per_rev=0)
     assert canio.resolve_joint_io("can") == ("socketcan" if SOCKETCAN_OK else "remote")
@@ -429,14 +430,14 @@ def test_remote_server_subprocess_two_client_processes():
     """Server process on a free loopback port; the slave side runs in a second process
     (echo: every state tick comes back as a command tick), this process is the plant."""
     run = f"rt{os.getpid()}"
-    srv, url = canio.start_server_process(0, f"teleop-{run}")
+    srv, url = canserver.start_server_process(0, f"teleop-{run}")
     echo = None
     p = None
     try:
         port = int(url.rsplit(":", 1)[1].strip("/"))
         assert _listening_addresses(port) == {"0100007F"}          # 127.0.0.1 only
         n = 100
-        echo = subprocess.Popen([sys.executable, "-m", "common.canio", "_echo", "--url", url,
+        echo = subprocess.Popen([sys.executable, "-m", "harness.canserver", "_echo", "--url", url,
                                  "--run-id", run, "--ticks", str(n)], cwd=str(ROOT))
         p = canio.CanJointBus("plant", run, interface="remote", channel=url)
         pub, sub = p.publisher(canio.KEY_STATE), p.subscriber(canio.KEY_COMMAND, depth=4096)
@@ -457,19 +458,19 @@ def test_remote_server_subprocess_two_client_processes():
         assert echo.wait(20) == 0
         assert all(p.counts[r] == 0 for r in canio.REASONS)
         # the server goes away: a blocked recv ends with None, the bus says why
-        canio.stop_process(srv)
+        canserver.stop_process(srv)
         assert sub.recv(10.0) is None and p.broken
     finally:
         if p is not None:
             p.close()
         if echo is not None and echo.poll() is None:
-            canio.stop_process(echo)
-        canio.stop_process(srv)
+            canserver.stop_process(echo)
+        canserver.stop_process(srv)
     assert srv.returncode is not None
 
 
 def test_remote_server_thread_two_client_objects():
-    server, thread, url = canio.start_server_thread(0, _chan())
+    server, thread, url = canserver.start_server_thread(0, _chan())
     p = s = None
     try:
         p = canio.CanJointBus("plant", "rt2", interface="remote", channel=url)
@@ -550,12 +551,13 @@ def test_three_process_lockstep_over_the_remote_stand_in_equals_quantised_refere
     import sys
     from pathlib import Path as _P
 
-    from common import config as _config, sim as _sim
-    from common.compare import diff_runs
+    from common import config as _config
+    from harness import sim as _sim
+    from harness.compare import diff_runs
     paper = _P(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
     ticks = 800
     out = tmp_path / "can"
-    r = subprocess.run([sys.executable, "-m", "common.cli", "start", "--mode", "lockstep", "--joint-io", "can",
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--joint-io", "can",
                         "--ticks", str(ticks), "--out", str(out), "--no-figures", "--scenario", str(paper)],
                        capture_output=True, text=True, timeout=240, start_new_session=True)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -578,8 +580,9 @@ def test_in_process_run_over_the_virtual_bus_equals_quantised_reference(tmp_path
     the run that only applies the encoding's quantisation, bit for bit."""
     from pathlib import Path as _P
 
-    from common import config as _config, sim as _sim
-    from common.compare import diff_runs
+    from common import config as _config
+    from harness import sim as _sim
+    from harness.compare import diff_runs
     sc = _config.load(_P(__file__).resolve().parent.parent / "scenarios" / "paper.toml")
     _sim.run_reference(sc, tmp_path / "virtual", progress=False, ticks=600, joint_io="virtual")
     _sim.run_reference(sc, tmp_path / "quant", progress=False, ticks=600, joint_io="can")

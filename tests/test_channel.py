@@ -12,9 +12,10 @@ import msgspec
 import numpy as np
 import pytest
 
-from common import config, sim
+from common import config
+from harness import sim
 from common.channel import ChannelModel, LinkReceiver
-from common.compare import diff_runs
+from harness.compare import diff_runs
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"

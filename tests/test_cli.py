@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from common import cli
+from harness import cli
 
 
 def _parser_actions(argv):
@@ -47,7 +47,7 @@ def test_every_start_option_has_help_and_defaults_are_shown():
 
 
 def test_timing_figure_of_a_lockstep_run_raises_no_warning(tmp_path):
-    from common import figures
+    from harness import figures
     t = {"plant": {"compute_us": np.full(50, 20.0), "lateness_us": np.zeros(50),
                    "age_ticks_joint_command": np.zeros(50)}}
     with warnings.catch_warnings():

@@ -1,4 +1,4 @@
-"""Closed-loop tests of the in-process reference run (common.sim.run_reference).
+"""Closed-loop tests of the in-process reference run (harness.sim.run_reference).
 
 The full 10 s paper scenario (Section 4) must reach the tracking, estimation and
 transparency levels the paper reports; runs are deterministic to the bit; every link of the
@@ -15,10 +15,11 @@ import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-from common import config, report, sim  # noqa: E402
-from common.compare import compare_runs  # noqa: E402
+from common import config
+from harness import report, sim  # noqa: E402
+from harness.compare import compare_runs  # noqa: E402
 from common.record import read_table, to_arrays  # noqa: E402
-from common.system import build  # noqa: E402
+from harness.system import build  # noqa: E402
 
 PAPER = _ROOT / "scenarios" / "paper.toml"
 SHORT = 500
@@ -83,7 +84,7 @@ def test_paper_run_meets_the_papers_performance(full_run):
 
 
 def test_paper_run_metrics_agree_with_the_record(full_run):
-    """Recompute a few metrics from the raw record, independently of common.metrics."""
+    """Recompute a few metrics from the raw record, independently of harness.metrics."""
     d, _, m = full_run
     a = arrays(d)
     t = a["t_s"]

@@ -1,5 +1,5 @@
 """``teleop compare``: identical only with the same ticks, columns, period and values within
-atol; the first line says why not; distinct exit codes (common/compare.py)."""
+atol; the first line says why not; distinct exit codes (harness/compare.py)."""
 from __future__ import annotations
 
 import json
@@ -13,8 +13,8 @@ import pyarrow.ipc as ipc
 import pytest
 
 from common import config
-from common.cli import main as teleop
-from common.compare import compare_runs, diff_runs
+from harness.cli import main as teleop
+from harness.compare import compare_runs, diff_runs
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 N = 10000                                  # the paper scenario's ticks (10 s at 1 ms)
@@ -207,7 +207,7 @@ def test_window_on_a_truncated_run(ref, tmp_path, capsys):
 
 
 def test_parse_window():
-    from common.compare import parse_window
+    from harness.compare import parse_window
     assert parse_window("10:20") == (10, 20)
     assert parse_window(":20") == (None, 20)
     assert parse_window("10:") == (10, None)
@@ -226,7 +226,7 @@ def test_unreadable_run_exits_2(ref, tmp_path, capsys):
 
 def test_real_reference_record(tmp_path, capsys):
     """A short in-process reference run against a copy and against its first 150 ticks."""
-    from common import sim
+    from harness import sim
     ref = tmp_path / "ref"
     sim.run_reference(config.load(PAPER), ref, progress=False, ticks=300)
     cp = tmp_path / "cp"

@@ -1,5 +1,5 @@
 """Cross-check of the 1 kHz tick-driven components against the independent continuous-time
-model of the same closed loop (``common.continuous``, one ODE integrated by solve_ivp).
+model of the same closed loop (``harness.continuous``, one ODE integrated by solve_ivp).
 
 With zero link delays the only differences between the two are the discretisation of the
 1 kHz run (zero-order-held torque, Euler observer / integrals / master, per-tick gradient
@@ -33,9 +33,9 @@ import pytest
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 from common import config  # noqa: E402
-from common.continuous import OUTPUT_COLUMNS, simulate_continuous  # noqa: E402
+from harness.continuous import OUTPUT_COLUMNS, simulate_continuous  # noqa: E402
 from common.record import read_table, to_arrays  # noqa: E402
-from common.sim import run_reference  # noqa: E402
+from harness.sim import run_reference  # noqa: E402
 
 T_END = 3.0          # s, the paper scenario shortened (its path and force run over 10 s)
 T_CHECK = 1.0        # s, compare after the initial transient

@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import config, faults
+from common import config
+from harness import faults
 from common.record import read_table, to_arrays
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -148,7 +149,7 @@ def test_diverging_slave_stops_commanding_and_the_plant_brakes(tmp_path):
     the protective stop at tick 1, it stops commanding, the drives brake on their own speed
     20 ticks after the last command, and the non-finite feedback it later computes is never
     sent (the fault is reported)."""
-    from common import sim
+    from harness import sim
     from common.record import read_table, to_arrays
     text = PAPER.read_text().replace("K_ps = [2000.0, 2000.0]", "K_ps = [2.0e7, 2.0e7]")
     p = tmp_path / "unstable.toml"

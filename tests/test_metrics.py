@@ -1,11 +1,12 @@
-"""Metrics of short and real-time-like records (common/metrics.py) and the validation of
+"""Metrics of short and real-time-like records (harness/metrics.py) and the validation of
 ``--ticks`` in ``teleop start``, ``teleop sim`` and the process command lines."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from common import cli, metrics, procmain
+from common import procmain
+from harness import cli, metrics
 
 PERIOD = 0.001
 
@@ -75,7 +76,7 @@ def test_run_shorter_than_the_settle_time_says_why(capsys):
 @pytest.mark.parametrize("value", ["-5", "0", "x"])
 def test_ticks_must_be_a_positive_int_in_teleop_start_and_sim(value, monkeypatch, capsys):
     called = []
-    monkeypatch.setattr("common.startall.main", lambda a: called.append(a) or 0)
+    monkeypatch.setattr("harness.startall.main", lambda a: called.append(a) or 0)
     monkeypatch.setattr(cli, "cmd_sim", lambda a: called.append(a) or 0)
     for cmd in ("start", "sim"):
         with pytest.raises(SystemExit) as e:
@@ -88,7 +89,7 @@ def test_ticks_must_be_a_positive_int_in_teleop_start_and_sim(value, monkeypatch
 
 def test_ticks_accepted_when_positive(monkeypatch):
     called = []
-    monkeypatch.setattr("common.startall.main", lambda a: called.append(("start", a.ticks)) or 0)
+    monkeypatch.setattr("harness.startall.main", lambda a: called.append(("start", a.ticks)) or 0)
     monkeypatch.setattr(cli, "cmd_sim", lambda a: called.append(("sim", a.ticks)) or 0)
     assert cli.main(["start", "--ticks", "5"]) == 0
     assert cli.main(["sim", "--ticks", "7"]) == 0

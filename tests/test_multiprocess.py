@@ -31,12 +31,12 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from common import config, schema  # noqa: E402
-from common.compare import diff_runs  # noqa: E402
+from harness.compare import diff_runs  # noqa: E402
 from common.nodes import LINKS, NAMES  # noqa: E402
 from common.record import read_table, to_arrays  # noqa: E402
-from common.report import load_run  # noqa: E402
-from common.sim import run_reference  # noqa: E402
-from common.system import build  # noqa: E402
+from harness.report import load_run  # noqa: E402
+from harness.sim import run_reference  # noqa: E402
+from harness.system import build  # noqa: E402
 from common.transport import mesh_endpoints  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -149,7 +149,7 @@ def _reference(scenario, ticks, tmp_path_factory) -> Path:
 
 
 def _assert_identical(ref: Path, run: Path, scenario, ticks):
-    r = subprocess.run([sys.executable, "-m", "common.cli", "compare", str(ref), str(run), "--atol", "0"],
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "compare", str(ref), str(run), "--atol", "0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert r.returncode == 0, f"teleop compare exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
     diffs, n, only = diff_runs(ref, run)

@@ -1,4 +1,4 @@
-"""The real-network run (common/netns.py, scripts/netns_run.sh): master in one network
+"""The real-network run (harness/netns.py, scripts/netns_run.sh): master in one network
 namespace, plant + slave in another, joined by a veth pair, Zenoh over TCP across it.
 
 * a lock-step run across the namespaces equals the in-process reference bit for bit, and the
@@ -29,8 +29,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from common import netns  # noqa: E402
-from common.compare import diff_runs  # noqa: E402
+from harness import netns  # noqa: E402
+from harness.compare import diff_runs  # noqa: E402
 from common.nodes import NAMES  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -54,7 +54,7 @@ def run_id():
 
 
 def _netns_run(run_id, out: Path, *extra, ticks=TICKS, mode="lockstep"):
-    cmd = [sys.executable, "-m", "common.netns", "--run-id", run_id, "--out", str(out),
+    cmd = [sys.executable, "-m", "harness.netns", "--run-id", run_id, "--out", str(out),
            "--scenario", str(PAPER), "--mode", mode, "--ticks", str(ticks), "--no-report",
            "--timeout", str(RUN_TIMEOUT_S - 10), "--join-timeout", "30", "--peer-timeout", "30", *extra]
     try:
@@ -77,7 +77,8 @@ _REF: dict = {}
 
 def _reference(tmp_path_factory) -> Path:
     if "ref" not in _REF:
-        from common import config, sim
+        from common import config
+        from harness import sim
         out = tmp_path_factory.mktemp("netns-ref")
         sim.run_reference(config.load(PAPER), out, progress=False, ticks=TICKS)
         _REF["ref"] = out
@@ -85,7 +86,7 @@ def _reference(tmp_path_factory) -> Path:
 
 
 def _assert_equals_reference(ref: Path, run: Path):
-    r = subprocess.run([sys.executable, "-m", "common.cli", "compare", str(ref), str(run), "--atol", "0"],
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "compare", str(ref), str(run), "--atol", "0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, f"teleop compare exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
     diffs, n, only = diff_runs(ref, run)
@@ -195,7 +196,7 @@ def test_netem_missing_fails_clearly_and_leaves_nothing(run_id, tmp_path):
 @needs_netns
 def test_sigterm_to_the_runner_removes_everything(run_id, tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "common.netns", "--run-id", run_id, "--out", str(out), "--mode", "realtime",
+    cmd = [sys.executable, "-m", "harness.netns", "--run-id", run_id, "--out", str(out), "--mode", "realtime",
            "--ticks", "120000", "--no-report", "--timeout", "60"]
     err = open(tmp_path / "runner.stderr", "wb")
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
@@ -238,7 +239,7 @@ def test_allow_remote_is_the_only_relaxation():
         assert validate_endpoint(ep, allow_remote=True) == ep
     args = SimpleNamespace(scenario=str(PAPER), mode="lockstep", peer_timeout=30.0, join_timeout=60.0,
                            ticks=10, sched_fifo=0, transport="tcp", viewer=False, pin=False)
-    from common.startall import _cmd as start_cmd      # what `teleop start` passes
+    from harness.startall import _cmd as start_cmd      # what `teleop start` passes
     flags = lambda c: {x for x in c if x.startswith("--")}  # noqa: E731
     for name in NAMES:
         extra = flags(netns.process_cmd(name, args, "relax", Path("/tmp/x"), eps)) - flags(

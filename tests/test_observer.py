@@ -18,7 +18,7 @@ _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 from common import config  # noqa: E402
 from common.arm import PlanarArm  # noqa: E402
-from common.system import build  # noqa: E402
+from harness.system import build  # noqa: E402
 from slave_proc.controller import MasterCommand  # noqa: E402
 from slave_proc.observer import GPIObserver, ObserverState, force_estimate  # noqa: E402
 

@@ -24,10 +24,11 @@ import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-from common import config, report, sim  # noqa: E402
-from common.compare import diff_runs  # noqa: E402
-from common.report import load_run  # noqa: E402
-from common.system import build  # noqa: E402
+from common import config
+from harness import report, sim  # noqa: E402
+from harness.compare import diff_runs  # noqa: E402
+from harness.report import load_run  # noqa: E402
+from harness.system import build  # noqa: E402
 from master_proc.master import IdealMaster  # noqa: E402
 from master_proc.physical import (HAPTIC_DEVICE, PhysicalMaster, linear_update_matrix,  # noqa: E402
                                   normal_mode, spectral_radius, variant_matrix)
@@ -327,7 +328,7 @@ def test_lockstep_physical_master_with_delays_equals_reference(tmp_path):
     run = tmp_path / "mp"
     log = tmp_path / "start.log"
     with open(log, "wb") as f:
-        p = subprocess.Popen([sys.executable, "-m", "common.cli", "start", "--scenario", str(scen),
+        p = subprocess.Popen([sys.executable, "-m", "harness.cli", "start", "--scenario", str(scen),
                               "--mode", "lockstep", "--ticks", str(ticks), "--out", str(run),
                               "--run-id", f"tmpphys{uuid.uuid4().hex[:8]}", "--no-figures"],
                              cwd=_ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

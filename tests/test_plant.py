@@ -20,7 +20,7 @@ _ROOT = pathlib.Path(__file__).resolve().parents[1]
 from common import config  # noqa: E402
 from common.arm import PlanarArm  # noqa: E402
 from common.surface import Circle, Plane  # noqa: E402
-from common.system import build  # noqa: E402
+from harness.system import build  # noqa: E402
 from plant_proc.plant import ContactPlant, PlantState  # noqa: E402
 
 PAPER = _ROOT / "scenarios" / "paper.toml"

@@ -37,7 +37,7 @@ from common import transport as tp
 from common.nodes import NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
-TELEOP = [sys.executable, "-m", "common.cli"]
+TELEOP = [sys.executable, "-m", "harness.cli"]
 
 
 def _run_id(tag):

@@ -1,5 +1,5 @@
 """Tests of common.record (Arrow IPC stream records) and of the partial-run handling of
-common.report.
+harness.report.
 
 Truncated files are made by cutting a finished record at byte offsets measured while it was
 written (the file size after each flushed batch), so a cut "in the middle of the last batch"
@@ -18,7 +18,8 @@ import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-from common import config, report, sim  # noqa: E402
+from common import config
+from harness import report, sim  # noqa: E402
 from common.record import Recorder, merge_on_tick, read_table, to_arrays  # noqa: E402
 
 PAPER = _ROOT / "scenarios" / "paper.toml"

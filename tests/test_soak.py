@@ -1,4 +1,4 @@
-"""``teleop soak`` (common.soak): a short real soak beside one CPU burner (outputs, the
+"""``teleop soak`` (harness.soak): a short real soak beside one CPU burner (outputs, the
 table read back against each run's metrics.json/run.json, the burners gone afterwards),
 Ctrl-C in the middle, the tabulation of runs with and without the newer metrics fields,
 and argument checks.  No assertion on a timing figure: only that the table holds the
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from common import soak
+from harness import soak
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 300          # only there so that a broken soak cannot hang the suite
@@ -43,7 +43,7 @@ def _processes_naming(text: str) -> list[int]:
 
 
 def _soak(out: Path, *args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "common.cli", "soak", "--out", str(out), *args],
+    return subprocess.Popen([sys.executable, "-m", "harness.cli", "soak", "--out", str(out), *args],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
 
@@ -235,7 +235,7 @@ def test_tabulation_with_and_without_the_newer_fields(tmp_path):
 
 
 def test_bad_arguments_exit_2(tmp_path):
-    from common.cli import main
+    from harness.cli import main
     with pytest.raises(SystemExit) as e:
         main(["soak", "--load", "3", "--out", str(tmp_path)])
     assert e.value.code == 2

@@ -21,10 +21,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from common import config, report  # noqa: E402
+from common import config
+from harness import report  # noqa: E402
 from common.nodes import NAMES  # noqa: E402
 from common.record import read_table, to_arrays  # noqa: E402
-from common.sim import run_reference  # noqa: E402
+from harness.sim import run_reference  # noqa: E402
 from common.transport import mesh_endpoints  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -95,7 +96,7 @@ class Start:
         self.stderr_f = open(out / "start.stderr", "wb")
         self.seen: set[int] = set()
         self.extra: list[subprocess.Popen] = []
-        cmd = [sys.executable, "-m", "common.cli", "start", "--mode", "lockstep", "--run-id", run_id,
+        cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--run-id", run_id,
                "--out", str(out), "--no-figures", *args]
         # a shell's background job (e.g. CI) may hand us SIGINT ignored, and an ignored
         # signal stays ignored across exec: reset it so that the SIGINT test means something
@@ -215,7 +216,7 @@ def _reference(tmp_path_factory, ticks=TICKS):
 
 
 def _compare(a, b):
-    return subprocess.run([sys.executable, "-m", "common.cli", "compare", str(a), str(b), "--atol", "0"],
+    return subprocess.run([sys.executable, "-m", "harness.cli", "compare", str(a), str(b), "--atol", "0"],
                           cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT_S)
 
 
@@ -355,7 +356,7 @@ def test_survivors_that_stopped_ticking_get_the_wrapup_bound_not_the_grace_bound
     """A survivor whose loop is over (its ``stopped`` control message) but whose wrap-up
     (records, summary) is still running is not stopped at the end of the grace wait; one
     that never said so is.  Time is the test's: ``time.monotonic`` is replaced."""
-    from common import startall
+    from harness import startall
     now = [1000.0]
     monkeypatch.setattr(startall.time, "monotonic", lambda: now[0])
     procs = {"slave": _Proc(-9), "plant": _Proc(), "master": _Proc()}

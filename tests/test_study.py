@@ -1,4 +1,4 @@
-"""A small delay study (common/study.py): two delays, short runs, both masters, with loss;
+"""A small delay study (harness/study.py): two delays, short runs, both masters, with loss;
 study.json has the expected structure and delay_study.png is written; the argument parsing
 of ``teleop study delay``."""
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-from common import study  # noqa: E402
+from harness import study  # noqa: E402
 
 TICKS = 1200
 

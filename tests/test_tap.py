@@ -29,7 +29,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 WIRE = ROOT / "docs" / "wire.md"
-TELEOP = [sys.executable, "-m", "common.cli"]
+TELEOP = [sys.executable, "-m", "harness.cli"]
 TICKS = 1500
 
 # what docs/wire.md states about the header (asserted against the page below)

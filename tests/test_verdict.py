@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import verdict
+from harness import verdict
 from common.record import read_table, to_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,7 +104,7 @@ def test_reference_run_of_a_lossy_link_is_a_safety_stop_with_its_events(tmp_path
     p = tmp_path / "lossy.toml"
     p.write_text(text)
     out = tmp_path / "ref"
-    r = subprocess.run([sys.executable, "-m", "common.cli", "sim", "--scenario", str(p), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "sim", "--scenario", str(p), "--out", str(out),
                         "--ticks", "1500", "--quiet", "--no-figures"], cwd=ROOT, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == verdict.EXIT["safety_stop"], r.stdout + r.stderr
@@ -119,7 +119,7 @@ def test_reference_run_of_a_lossy_link_is_a_safety_stop_with_its_events(tmp_path
 
 def _start(tmp_path, tag, ticks, *extra):
     out = tmp_path / tag
-    cmd = [sys.executable, "-m", "common.cli", "start", "--ticks", str(ticks), "--out", str(out),
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--ticks", str(ticks), "--out", str(out),
            "--run-id", f"tmp{tag}{uuid.uuid4().hex[:8]}", "--no-figures", *extra]
     log = open(tmp_path / f"{tag}.console", "w")
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)

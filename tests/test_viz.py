@@ -2,7 +2,8 @@
 gradient and the 2D scene, on the run's recording id."""
 from pathlib import Path
 
-from common import config, sim, viz
+from common import config, viz
+from harness import sim
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 

@@ -4,9 +4,9 @@ the bare 1 kHz loop floor measured in the same session.
     teleop soak [--runs N] [--load 0|1|2] [--ticks T] [--out DIR] [--scenario F]
                 [--floor-s S] [--keep-rrd] [-- extra teleop start arguments]
 
-Each run is ``python -m common.cli start --mode realtime`` (what ``scripts/start_all.sh``
+Each run is ``python -m harness.cli start --mode realtime`` (what ``scripts/start_all.sh``
 runs, without figures) into ``DIR/run-XX``.  Before the runs the floor is measured with
-bench.py's bare-loop child (:func:`common.bench.measure_loops`: ``PeriodicTimer.wait``,
+bench.py's bare-loop child (:func:`harness.bench.measure_loops`: ``PeriodicTimer.wait``,
 timer slack 1 ns) for ``--floor-s`` seconds, idle, and again under the load when
 ``--load`` > 0.  The load is ``--load`` pure-Python CPU burners (bench.py's ``burn`` child):
 started before the loaded floor, each ends by itself after a deadline and when this process
@@ -315,7 +315,7 @@ def plot_worst(run_dir: Path, out_png: Path, floor_p99_us=None, title="") -> boo
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from .record import read_table, to_arrays
+    from common.record import read_table, to_arrays
     run_dir = Path(run_dir)
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
     drew = False
@@ -369,7 +369,7 @@ def floor_policy(extra=()) -> tuple[int | None, str]:
     """The scheduling the runs' processes get, for the floor: (SCHED_FIFO priority or None,
     description).  ``teleop start`` uses SCHED_FIFO where permitted unless ``--rt off``
     (common.rtclock); ``--sched-fifo N`` sets the priority."""
-    from . import rtclock
+    from common import rtclock
     extra = list(extra)
     rt = "auto"
     prio = None
@@ -395,7 +395,7 @@ def floor_policy(extra=()) -> tuple[int | None, str]:
 
 
 def awake_policy(extra=()) -> tuple[bool, str]:
-    """Whether the runs keep the CPUs awake (``--keep-awake``, common.awake), for the floor."""
+    """Whether the runs keep the CPUs awake (``--keep-awake``, harness.awake), for the floor."""
     from . import awake
     extra = list(extra)
     mode = "off"                     # teleop start's default
@@ -421,7 +421,7 @@ def measure_floor(children: bench.Children, seconds: float, tmpdir: str, fifo_pr
 
 
 def _measure_floor(children: bench.Children, seconds: float, tmpdir: str, fifo_prio: int | None = None) -> dict:
-    """The bare-loop floor (bench.py's :func:`~common.bench.measure_loops`), one process,
+    """The bare-loop floor (bench.py's :func:`~harness.bench.measure_loops`), one process,
     ``seconds`` long; with ``fifo_prio`` the loop process runs SCHED_FIFO at that priority
     (inherited from this thread, which holds it only while the loop is started)."""
     ticks = max(200, int(seconds * 1e9 / bench.PERIOD_NS))
@@ -454,7 +454,7 @@ class Burners:
         self.pids = [p.pid for p in self.procs]
 
     def stop(self):
-        from .procutil import stop_groups
+        from common.procutil import stop_groups
         stop_groups(self.procs, signal.SIGKILL, 5.0)
 
 
@@ -463,7 +463,7 @@ def run_soak(cfg: SoakConfig, out: Path, say=print, children: bench.Children | N
     returns (soak dict, exit status).  KeyboardInterrupt stops the burners and the current
     run, writes what was done and returns 130."""
     cfg.validate()
-    from . import config
+    from common import config
     sc = config.load(cfg.scenario)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)

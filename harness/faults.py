@@ -24,12 +24,13 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from . import config, schema, sim
+from common import config, schema
+from . import sim
 from .cli import DEFAULT_SCENARIO
 from .compare import diff_runs
-from .nodes import NAMES
-from .record import read_table, to_arrays
-from .rtclock import monotonic_ns
+from common.nodes import NAMES
+from common.record import read_table, to_arrays
+from common.rtclock import monotonic_ns
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -164,7 +165,7 @@ def _group_members(pgid: int) -> list[int]:
 def _remove_run_sockets(run_id: str, victim: str):
     """The killed process's unix socket (start removes the run's sockets itself; this is for
     whatever it left)."""
-    from . import transport
+    from common import transport
     try:
         if hasattr(transport, "remove_socket_dir"):
             transport.remove_socket_dir(run_id)
@@ -181,13 +182,13 @@ def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 3000
     runs): the survivors must notice, tick on to their safe states (each one's flag set at
     the end of its own record), exit by themselves with an error naming the victim, and
     leave readable records."""
-    from .procutil import stop_groups
+    from common.procutil import stop_groups
     run_id = f"f{victim[0]}{mode[0]}{os.getpid() % 10000}"
     out = (workdir / f"kill-{victim}-{mode}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     survivors = [n for n in NAMES if n != victim]
     row = {"fault": f"kill -9 {victim} ({mode})"}
-    cmd = [sys.executable, "-m", "common.cli", "start", "--mode", mode, "--scenario", str(Path(sc_path).resolve()),
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", mode, "--scenario", str(Path(sc_path).resolve()),
            "--run-id", run_id, "--out", str(out), "--ticks", str(ticks), "--peer-timeout", "20",
            "--join-timeout", "60", "--no-figures"]
     log = open(out / "start.log", "w")
@@ -291,7 +292,7 @@ def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
 def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
     """A faulty publisher sends every kind of bad joint_state message to the slave during a
     lock-step run; the run must equal the reference run without them."""
-    from .transport import Bus, mesh_endpoints
+    from common.transport import Bus, mesh_endpoints
     run_id = f"fb{os.getpid() % 10000}"
     out = workdir / "bad-input"
     out.mkdir(parents=True, exist_ok=True)

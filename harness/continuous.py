@@ -57,7 +57,7 @@ import math
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .trajectory import DesiredForce, make_path
+from common.trajectory import DesiredForce, make_path
 
 #: Baumgarte stabilisation of the plant constraint (phidd + 2 a phid + b^2 phi = 0) [1/s]
 BAUMGARTE_ALPHA = 100.0
@@ -127,7 +127,7 @@ class ContinuousLoop:
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self) -> np.ndarray:
-        """As common/system.py: everything at rest, master = slave = the human's start point
+        """As common/initial.py: everything at rest, master = slave = the human's start point
         (slave tip on the surface), observer at the measured q with zero velocity and
         disturbance, Jhat = slave.estimator.initial_gradient, all integrals zero."""
         sc, sl = self.sc, self.sl

@@ -2,7 +2,7 @@
 with one run id, show live progress, stop everything at the end or on Ctrl-C, report.
 
 Only this command's own children are ever signalled, by process group (each child is
-started in a new session).  Exit status: the run's verdict (``common.verdict``: 0 ok,
+started in a new session).  Exit status: the run's verdict (``harness.verdict``: 0 ok,
 3 fault, 4 safety_stop, 5 degraded, 6 host_stall, 130 interrupted; 2 bad input), and the
 name of the process that failed first.
 """
@@ -17,8 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from .nodes import NAMES
-from .procutil import stop_groups
+from common.nodes import NAMES
+from common.procutil import stop_groups
 
 
 def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
@@ -107,9 +107,9 @@ class _Survivors:
 def _progress_bus(run_id, transport, out=None, secure=None):
     """A connect-only Zenoh session to the three listeners, for status events (as the
     ``observer`` user, which may only subscribe, when the run is secured)."""
-    from .transport import Bus, mesh_endpoints
+    from common.transport import Bus, mesh_endpoints
     if secure:
-        from . import security
+        from common import security
         sec = security.ensure(run_id, out, auth=secure)
         names = tuple(NAMES) + ("observer",)
         eps = mesh_endpoints(None, run_id, names, transport="tls" if secure == "tls" else transport)
@@ -123,7 +123,7 @@ def _progress_bus(run_id, transport, out=None, secure=None):
 def _publish_endpoints(run_id, args, out):
     """``endpoints.json`` (docs/wire.md), written before any process listens; first the
     socket directories of dead runs (a SIGKILLed ``teleop start``) are swept."""
-    from .transport import endpoints_document, run_endpoints, sweep_stale_socket_dirs, write_endpoints_file
+    from common.transport import endpoints_document, run_endpoints, sweep_stale_socket_dirs, write_endpoints_file
     sweep_stale_socket_dirs()
     secure = getattr(args, "secure", None)
     eps = run_endpoints(run_id, NAMES, transport=args.transport, secure=secure)
@@ -135,7 +135,7 @@ def _publish_endpoints(run_id, args, out):
 
 def _remove_sockets(run_id):
     """The run's private socket directory goes at the end, also after a killed process."""
-    from .transport import remove_socket_dir
+    from common.transport import remove_socket_dir
     try:
         left = remove_socket_dir(run_id)
     except OSError as e:
@@ -146,8 +146,8 @@ def _remove_sockets(run_id):
 
 
 def main(args) -> int:
-    from . import config
-    from .schema import DecodeError, decode_control
+    from common import config
+    from common.schema import DecodeError, decode_control
     sc = config.load(args.scenario)           # fail fast on a bad scenario, naming the key
     run_id = args.run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid() % 10000}"
     out = Path(args.out or f"runs/{run_id}")
@@ -165,7 +165,8 @@ def main(args) -> int:
     can_server = can_url = None
     args.joint_io_resolved = "zenoh"
     if getattr(args, "joint_io", "zenoh") != "zenoh":
-        from .canio import resolve_joint_io, start_server_process
+        from common.canio import resolve_joint_io
+        from .canserver import start_server_process
         args.joint_io_resolved = resolve_joint_io(args.joint_io, args.can_channel)
         if args.joint_io_resolved == "remote":
             can_server, can_url = start_server_process(0, f"teleop-{run_id}")
@@ -184,7 +185,7 @@ def main(args) -> int:
     print(f"run {run_id} ({args.mode}) -> {out}", flush=True)
     _publish_endpoints(run_id, args, out)
     if args.mode == "realtime":
-        from .rtclock import RT_PRIORITY, rt_permission
+        from common.rtclock import RT_PRIORITY, rt_permission
         ok, why = rt_permission()
         rt = getattr(args, "rt", "auto")
         if rt == "off":
@@ -271,7 +272,7 @@ def main(args) -> int:
             if spinners.errors:
                 print(f"keep-awake: {'; '.join(spinners.errors)}", file=sys.stderr)
         if can_server is not None:
-            from .canio import stop_process
+            from .canserver import stop_process
             stop_process(can_server)
         for f in logs.values():
             f.close()
@@ -308,7 +309,7 @@ def main(args) -> int:
         from .cli import _print_metrics
         _print_metrics(m)
         print(f"metrics: {out / 'metrics.json'}   figures: {out / 'figures'}")
-        # the exit status is the verdict's (common.verdict: 0 only for ok)
+        # the exit status is the verdict's (harness.verdict: 0 only for ok)
         rc = m["exit_status"] if not (skip and m["verdict"] == "fault" and rc == 0) else rc
     except Exception as e:
         print(f"start: no report: {e}", file=sys.stderr)
@@ -344,7 +345,7 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
     parts = [out / f"record_{p}.arrows" for p in NAMES if (out / f"record_{p}.arrows").exists()]
     if len(parts) == len(NAMES):
         import pyarrow as pa
-        from .record import merge_on_tick, read_table
+        from common.record import merge_on_tick, read_table
         tabs = [read_table(p)[0] for p in parts]
         merged = merge_on_tick(tabs)
         with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:

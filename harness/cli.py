@@ -10,18 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
-
-
-def positive_int(text: str) -> int:
-    """argparse type of ``--ticks``: an integer >= 1 (argparse names the option)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer (>= 1), got {text!r}")
-    return v
+from common.config import DEFAULT_SCENARIO, positive_int
 
 
 def _atol(text: str) -> float:
@@ -41,7 +30,7 @@ def _window(text: str):
 
 
 def _scenario(path):
-    from . import config
+    from common import config
     return config.load(path)
 
 
@@ -52,7 +41,7 @@ def cmd_sim(args) -> int:
     info = sim.run_reference(sc, out, progress=not args.quiet, ticks=args.ticks, joint_io=args.joint_io)
     m = report.report(out, figs=not args.no_figures)
     if not args.no_figures:
-        from .viz import export_reference
+        from common.viz import export_reference
         export_reference(out, out.name, sc)
     print(f"run directory: {out}")
     for name, fault in info.get("faults", {}).items():
@@ -195,11 +184,11 @@ def main(argv=None) -> int:
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true", help="metrics only, no PNG figures")
-    st.set_defaults(fn=lambda a: __import__("common.startall", fromlist=["main"]).main(a))
+    st.set_defaults(fn=lambda a: __import__("harness.startall", fromlist=["main"]).main(a))
     f = sub.add_parser("faults", help="inject faults (killed processes, bad messages, lost links) and report")
     f.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     f.add_argument("--out", help="output directory (default runs/faults-<time>)")
-    f.set_defaults(fn=lambda a: __import__("common.faults", fromlist=["main"]).main(a))
+    f.set_defaults(fn=lambda a: __import__("harness.faults", fromlist=["main"]).main(a))
     nn = sub.add_parser("netns", help="run across two network namespaces joined by a veth pair (root)")
     from .netns import add_arguments, dispatch
     add_arguments(nn)
@@ -208,7 +197,7 @@ def main(argv=None) -> int:
     sd.add_argument("what", choices=["delay"])
     from .study import add_arguments as study_args
     study_args(sd)
-    sd.set_defaults(fn=lambda a: __import__("common.study", fromlist=["main"]).main(a))
+    sd.set_defaults(fn=lambda a: __import__("harness.study", fromlist=["main"]).main(a))
     b = sub.add_parser("bench", help="latency/jitter harness (floors + emulator); "
                        "`bench compute`: per-component cost per tick")
     b.add_argument("what", nargs="?", choices=["compute"], default=None)
@@ -224,18 +213,18 @@ def main(argv=None) -> int:
                         "130 interrupted")
     from .soak import add_arguments as soak_args
     soak_args(sk)
-    sk.set_defaults(fn=lambda a: __import__("common.soak", fromlist=["main"]).main(a))
+    sk.set_defaults(fn=lambda a: __import__("harness.soak", fromlist=["main"]).main(a))
     tp = sub.add_parser("tap", help="print a live run's messages decoded, or their rates/latencies "
                         "(like ros2 topic echo/hz; docs/wire.md)")
     from .tap import add_arguments as tap_args
     tap_args(tp)
-    tp.set_defaults(fn=lambda a: __import__("common.tap", fromlist=["main"]).main(a))
+    tp.set_defaults(fn=lambda a: __import__("harness.tap", fromlist=["main"]).main(a))
     args, extra = p.parse_known_args(argv)
     if extra and args.cmd == "tap" and not any(e.startswith("-") for e in extra):
         args.keys += extra           # `teleop tap RUN --count 5 KEY`: keys after options
     elif extra:
         p.error(f"unrecognized arguments: {' '.join(extra)}")
-    from .config import ScenarioError
+    from common.config import ScenarioError
     try:
         return args.fn(args)
     except (ScenarioError, FileNotFoundError, ValueError) as e:

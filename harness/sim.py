@@ -19,11 +19,13 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from . import config
-from .channel import ChannelModel, LinkReceiver
-from .nodes import LINKS, make_node
-from .record import Recorder, merge_on_tick, read_table
-from .system import build
+from common import config
+from common.channel import ChannelModel, LinkReceiver
+from common.nodes import LINKS
+from common.record import Recorder, merge_on_tick, read_table
+from master_proc.node import MasterNode
+from plant_proc.node import PlantNode
+from slave_proc.node import SlaveNode
 
 
 class _DelayLine:
@@ -52,8 +54,8 @@ def _virtual_can_links(sc, keep: list) -> dict:
     """Joint state and joint command sent as the DBC's frames over an in-process python-can
     ``virtual`` bus (the plant's and the slave's CanJointBus) and decoded back: the reference
     run through the very encoding of a CAN run, frame by frame."""
-    from . import schema
-    from .canio import CanJointBus, params_from_scenario
+    from common import schema
+    from common.canio import CanJointBus, params_from_scenario
     params = params_from_scenario(sc)
     chan = f"teleop-ref-{id(keep)}"
     buses = {r: CanJointBus(r, "reference", interface="virtual", channel=chan, params=params)
@@ -86,17 +88,15 @@ def _virtual_can_links(sc, keep: list) -> dict:
 
 def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | None = None,
                   joint_io: str = "zenoh") -> dict:
-    """Run the three nodes of ``common.nodes`` in one process on the schedule above, with
+    """Run the three processes' nodes in one process on the schedule above, with
     in-memory links that go through the same receiving end (``channel.LinkReceiver``:
     delays, emulated channel, latest-value semantics) as the multi-process runtime."""
-    import msgspec
     if ticks is not None:
-        sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+        sc = config.with_ticks(sc, ticks)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))
-    s = build(sc)
-    nodes = [make_node(name, s) for name in ("plant", "master", "slave")]   # order within a tick
+    nodes = [PlantNode(sc), MasterNode(sc), SlaveNode(sc)]   # order within a tick
     rx = {}
     for n in nodes:
         for spec in n.inputs:
@@ -108,7 +108,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     quant = {}
     can_buses = []
     if joint_io == "can":        # the CAN frames' quantisation of the joint I/O (common.canio)
-        from .canio import JointIo, params_from_scenario
+        from common.canio import JointIo, params_from_scenario
         jio = JointIo(params_from_scenario(sc))
         quant = {"joint_state": jio.quantise_state, "joint_command": jio.quantise_command}
     elif joint_io == "virtual":  # every joint I/O message as CAN frames on python-can's virtual bus

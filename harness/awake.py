@@ -14,7 +14,7 @@ The price is plain: every CPU is 100 % busy for the run's duration (the hypervis
 it), the spinners give way instantly to anything else.  Each spinner ends by itself: when
 its parent dies (``PR_SET_PDEATHSIG``, checked again every 0.1 s) and after ``seconds``.
 
-``python -m common.awake --cpu N --seconds S`` is the spinner; :class:`KeepAwake` starts
+``python -m harness.awake --cpu N --seconds S`` is the spinner; :class:`KeepAwake` starts
 and stops them (by process group).
 """
 from __future__ import annotations
@@ -84,7 +84,7 @@ class KeepAwake:
         for c in (cpus() if cpu_list is None else cpu_list):
             try:
                 self.procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "common.awake", "--cpu", str(c), "--seconds", f"{seconds:.1f}"],
+                    [sys.executable, "-m", "harness.awake", "--cpu", str(c), "--seconds", f"{seconds:.1f}"],
                     cwd=root, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                     stderr=subprocess.PIPE, start_new_session=True))
             except OSError as e:
@@ -95,7 +95,7 @@ class KeepAwake:
         return [p.pid for p in self.procs]
 
     def stop(self):
-        from .procutil import stop_groups
+        from common.procutil import stop_groups
         stop_groups(self.procs, signal.SIGKILL, 5.0)
         for p in self.procs:
             if p.stderr is not None:
@@ -145,7 +145,7 @@ def spin(cpu: int, seconds: float) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m common.awake",
+    p = argparse.ArgumentParser(prog="python -m harness.awake",
                                 description="one SCHED_IDLE spinner pinned to one CPU (see module doc)")
     p.add_argument("--cpu", type=int, required=True)
     p.add_argument("--seconds", type=float, required=True)

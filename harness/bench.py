@@ -28,7 +28,7 @@ docs/bench.md explains every figure.  Nothing here asserts a timing: on a shared
 the harness reports, it does not judge.
 
 The same module is the child process of the floor measurements
-(``python -m common.bench --child loop|unix-echo|zenoh-echo|burn ...``); every child ends
+(``python -m harness.bench --child loop|unix-echo|zenoh-echo|burn ...``); every child ends
 by itself (bounded ticks, idle timeout, parent watchdog) and is also stopped by PID.
 """
 from __future__ import annotations
@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import rtclock
+from common import rtclock
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "scenarios" / "paper.toml"
@@ -86,7 +86,7 @@ class BenchConfig:
     scenario: str = str(DEFAULT_SCENARIO)
     run_emulator: bool = True
     keep_rrd: bool = False            # keep the emulator runs' rerun recordings (*.rrd)
-    soak_runs: int = 3                # common.soak section: real-time runs beside load_procs burners
+    soak_runs: int = 3                # harness.soak section: real-time runs beside load_procs burners
     soak_floor_s: float = 2.0         # its bare-loop floor, per condition
 
     @classmethod
@@ -237,11 +237,11 @@ class Children:
         return p
 
     def bench_child(self, kind: str, *args, **kw) -> subprocess.Popen:
-        return self.start([sys.executable, "-m", "common.bench", "--child", kind, *map(str, args)], **kw)
+        return self.start([sys.executable, "-m", "harness.bench", "--child", kind, *map(str, args)], **kw)
 
     @staticmethod
     def stop(p: subprocess.Popen, sig=signal.SIGTERM, grace_s: float = 3.0):
-        from .procutil import stop_groups
+        from common.procutil import stop_groups
         stop_groups([p], sig, grace_s)
 
     def stop_all(self):
@@ -313,7 +313,7 @@ def _child_zenoh_echo(a) -> int:
     last = [time.monotonic()]
     _parent_watchdog(idle_s=15.0, last=last)
     rtclock.set_timer_slack_ns(1)          # before zenoh.open: its threads inherit it
-    from .transport import Bus
+    from common.transport import Bus
     eps = json.loads(a.endpoints)
     with Bus.mesh(a.run_id, "echo", ["bench", "echo"], endpoints=eps) as bus:
         pong = bus.publisher("pong", congestion="block")
@@ -342,7 +342,7 @@ def _child_burn(a) -> int:
 
 
 def _child_main(argv) -> int:
-    p = argparse.ArgumentParser(prog="python -m common.bench --child")
+    p = argparse.ArgumentParser(prog="python -m harness.bench --child")
     p.add_argument("--child", required=True, choices=["loop", "unix-echo", "zenoh-echo", "burn"])
     p.add_argument("--ticks", type=int, default=1000)
     p.add_argument("--epoch-ns", type=int, default=0)
@@ -364,7 +364,7 @@ def _child_main(argv) -> int:
 def message_size() -> int:
     """Bytes of the largest message on an emulator link (header + float64 fields)."""
     try:
-        from . import schema
+        from common import schema
         return schema.HEADER_SIZE + 8 * max(len(t.fields) for t in (
             schema.JOINT_STATE, schema.JOINT_COMMAND, schema.MASTER_COMMAND, schema.SLAVE_FEEDBACK))
     except Exception:
@@ -483,7 +483,7 @@ class _RecvWatchdog:
 
 def measure_zenoh_rtt(children: Children, transport: str, n: int, warmup: int, size: int,
                       tmpdir: str) -> dict:
-    from .transport import Bus, free_tcp_port, mesh_endpoints, tcp_endpoint
+    from common.transport import Bus, free_tcp_port, mesh_endpoints, tcp_endpoint
     run_id = f"bench{uuid.uuid4().hex[:8]}"
     names = ["bench", "echo"]
     if transport == "tcp":
@@ -704,7 +704,7 @@ def _read_timing(run_dir: Path, name: str) -> dict[str, np.ndarray] | None:
     f = run_dir / f"timing_{name}.arrows"
     if not f.exists():
         return None
-    from .record import read_table, to_arrays
+    from common.record import read_table, to_arrays
     t, _ = read_table(f)
     return to_arrays(t)
 
@@ -820,11 +820,11 @@ def _is_our_process(pid: int, run_dir: Path) -> bool:
 
 def run_teleop_start(children: Children, run_dir: Path, mode: str, ticks: int | None,
                      scenario: str, progress: Progress, expect_s: float, extra=()) -> dict:
-    """``python -m common.cli start --mode MODE [--ticks N] --no-figures --out DIR``, bounded:
+    """``python -m harness.cli start --mode MODE [--ticks N] --no-figures --out DIR``, bounded:
     after ``expect_s + 90`` s it is interrupted (SIGINT, then SIGKILL), and the three
     processes it started are stopped by the PIDs they logged."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "common.cli", "start", "--mode", mode, "--no-figures",
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", mode, "--no-figures",
            "--out", str(run_dir), "--scenario", str(scenario)]
     if ticks:
         cmd += ["--ticks", str(int(ticks))]
@@ -861,7 +861,7 @@ def run_teleop_start(children: Children, run_dir: Path, mode: str, ticks: int | 
 
 def measure_emulator(cfg: BenchConfig, children: Children, progress: Progress, out: Path):
     """The three emulator runs; returns (emulator section, errors)."""
-    from . import config
+    from common import config
     sc = config.load(cfg.scenario)
     full_ticks = int(sc.run.ticks)
     rt_ticks = cfg.emulator_ticks or full_ticks
@@ -1423,7 +1423,7 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
 
 
 def measure_soak(cfg: BenchConfig, children: Children, progress: Progress, out: Path):
-    """The soak section (:mod:`common.soak`, into ``out/soak``); returns (section, errors).
+    """The soak section (:mod:`harness.soak`, into ``out/soak``); returns (section, errors).
     Runs that are not ``ok`` are results, not harness errors."""
     from . import soak
     try:
@@ -1485,7 +1485,7 @@ def _main(cfg: BenchConfig, out: Path, quick: bool, progress: Progress) -> int:
 if __name__ == "__main__":
     if "--child" in sys.argv[1:]:
         sys.exit(_child_main(sys.argv[1:]))
-    ap = argparse.ArgumentParser(prog="python -m common.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m harness.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out")
     ap.add_argument("--scenario", default=str(DEFAULT_SCENARIO))

@@ -70,8 +70,8 @@ class TapError(Exception):
 
 def resolve(target: str, transport: str = "unixsock", allow_remote: bool = False) -> dict:
     """Where to connect: ``{"run_id", "run_dir", "endpoints" {name: ep}, "secure", "source"}``."""
-    from .nodes import NAMES
-    from .transport import ENDPOINTS_FILE, _check_chunks, read_endpoints_file, run_endpoints
+    from common.nodes import NAMES
+    from common.transport import ENDPOINTS_FILE, _check_chunks, read_endpoints_file, run_endpoints
     p = Path(target)
     if p.is_dir() or p.name == ENDPOINTS_FILE:
         run_dir = p if p.is_dir() else p.parent
@@ -108,8 +108,8 @@ def resolve(target: str, transport: str = "unixsock", allow_remote: bool = False
 
 def _key_table(run_id: str):
     """{key under the prefix: Codec}: the data streams of common.nodes.LINKS."""
-    from .nodes import LINKS
-    from .schema import Codec
+    from common.nodes import LINKS
+    from common.schema import Codec
     return {key: Codec(mt, run_id) for key, mt, _delay in LINKS.values()}
 
 
@@ -147,10 +147,10 @@ class Tap:
 
     # ------------------------------------------------------------------ set-up
     def _open(self, where: dict):
-        from .transport import Bus
+        from common.transport import Bus
         kw = {}
         if where["secure"]:
-            from . import security
+            from common import security
             d = (where["run_dir"] or Path("runs") / where["run_id"]) / security.SECRETS_DIR
             try:
                 sec = security.load(d, where["run_id"])
@@ -182,7 +182,7 @@ class Tap:
         return keys
 
     def _not_live(self, where: dict, waited_s: float) -> str:
-        from .transport import _split_endpoint
+        from common.transport import _split_endpoint
         missing, denied, present = [], [], []
         for ep in where["endpoints"].values():
             proto, path = _split_endpoint(ep)
@@ -211,7 +211,7 @@ class Tap:
     # ------------------------------------------------------------------ the loop
     def run(self) -> int:
         import zenoh
-        from .schema import DecodeError, decode_control
+        from common.schema import DecodeError, decode_control
         a = self.args
         if a.count < 0 or a.duration < 0 or a.wait < 0:
             raise TapError("--count, --duration and --wait must be >= 0", 2)

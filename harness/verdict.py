@@ -96,7 +96,7 @@ def record_events(a: dict, period_s: float) -> list[dict]:
 
 
 def _process_records(d: Path) -> dict[str, dict]:
-    from .record import read_table, to_arrays
+    from common.record import read_table, to_arrays
     recs = {}
     for p in ("plant", "slave", "master"):
         f = d / f"record_{p}.arrows"

@@ -10,7 +10,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from . import config, sim
+from common import config
+from . import sim
 from .system import build
 
 

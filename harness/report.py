@@ -4,8 +4,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from . import config, figures, metrics, verdict
-from .record import merge_on_tick, read_table, to_arrays
+from common import config
+from . import figures, metrics, verdict
+from common.record import merge_on_tick, read_table, to_arrays
 
 
 def load_run(run_dir: str | Path):
@@ -56,7 +57,7 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
     if m["partial"]:
         m["partial_reason"] = ("record file cut short" if not complete else
                                f"{m['ticks']} of {expected} ticks recorded")
-    # the verdict and the events that led to it (common.verdict)
+    # the verdict and the events that led to it (harness.verdict)
     metas = verdict.read_metas(d)
     m["events"] = verdict.collect_events(d, a, period, metas)
     stalls = [e for e in m["events"] if e["kind"] == "host_stall"]

@@ -1,7 +1,7 @@
 """The real-network run: master in one network namespace, plant + slave in another, joined
 by a veth pair, Zenoh over TCP across it (``scripts/netns_run.sh``, docs/netns.md).
 
-    python -m common.netns [--scenario FILE] [--run-id ID] [--out DIR]
+    python -m harness.netns [--scenario FILE] [--run-id ID] [--out DIR]
         [--mode lockstep|realtime] [--ticks N] [--rate 10mbit [--burst 32kbit] [--tbf-latency 50ms]]
         [--netem 'delay 10ms 2ms loss 1%'] [--subnet 10.200.0.0/30] [--timeout S] ...
 
@@ -211,7 +211,7 @@ class VethPair:
         existing = list_netns() & {self.ns_m, self.ns_s}
         if existing:
             raise NetnsError(f"namespace(s) {', '.join(sorted(existing))} already exist: another run "
-                             f"with run id {self.run_id!r}? (`python -m common.netns --cleanup "
+                             f"with run id {self.run_id!r}? (`python -m harness.netns --cleanup "
                              f"{self.run_id}` removes leftovers)")
         try:
             for ns in (self.ns_m, self.ns_s):
@@ -365,7 +365,7 @@ def process_cmd(name: str, args, run_id: str, out: Path, eps: dict[str, str]) ->
 
 
 def _stop(procs: dict[str, subprocess.Popen], grace_s: float = 5.0) -> None:
-    from .procutil import stop_groups
+    from common.procutil import stop_groups
     stop_groups(procs.values(), grace_s=grace_s)
 
 
@@ -390,7 +390,7 @@ def run(args) -> int:
     if why:
         log(f"netns: cannot run: {why}")
         return 2
-    from . import config
+    from common import config
     try:
         config.load(args.scenario)
     except config.ScenarioError as e:

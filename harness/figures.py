@@ -48,7 +48,7 @@ def _save(fig, path):
 
 
 def make_all(a: dict, out_dir: str | Path, surface=None, title: str = "", events=None) -> list[Path]:
-    """The paper's figures; ``events`` (common.verdict) are marked on the time axes."""
+    """The paper's figures; ``events`` (harness.verdict) are marked on the time axes."""
     global _EVENTS
     _EVENTS = list(events or [])
     try:

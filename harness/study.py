@@ -3,11 +3,11 @@
 For each master (``ideal``, ``physical``, ``literal``: ``master.kind``) and each delay d
 (ticks, applied to both ``links.master_to_slave`` and ``links.slave_to_master``, so the
 round trip is 2 d), optionally with Bernoulli loss on both master links, one run of the
-scenario.  Every run is the in-process reference run (``common.sim.run_reference``), which
+scenario.  Every run is the in-process reference run (``harness.sim.run_reference``), which
 is equal bit for bit to the lock-step three-process run (same nodes, same schedule, same
 channel receiver), so the study is reproducible and fast.
 
-Per run: the metrics of ``common.report`` (t >= 1 s) plus, from the record, the slave's
+Per run: the metrics of ``harness.report`` (t >= 1 s) plus, from the record, the slave's
 tracking error of the command it received (|x_s - x_m_cmd|: tracking without the pure lag),
 the master's distance from its virtual surface, and the checks below; then a status:
 
@@ -40,7 +40,7 @@ FORCE_BLOWUP_N = 100.0          # force error above this: diverged (lambda_sd <=
 FINITE_COLUMNS = ("x_m_m_0", "x_m_m_1", "lambda_v_n", "x_s_m_0", "x_s_m_1", "lambda_s_n",
                   "lambda_hat_n", "q_m_rad_0", "q_m_rad_1")
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
-REFERENCE_NOTE = ("in-process reference runs (common.sim.run_reference): equal bit for bit to "
+REFERENCE_NOTE = ("in-process reference runs (harness.sim.run_reference): equal bit for bit to "
                   "the lock-step three-process run of the same scenario")
 
 
@@ -92,7 +92,7 @@ def scenario_for(base, master: str, delay: int, loss: float = 0.0, seed: int = 1
     """The base scenario with ``master.kind``, both master link delays and the loss."""
     import msgspec
 
-    from . import config
+    from common import config
     m = msgspec.structs.replace(base.master, kind=master)
     links = msgspec.structs.replace(base.links, master_to_slave=delay, slave_to_master=delay)
     ch = base.channel
@@ -175,7 +175,8 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
     """One run of the study (picklable arguments: runs in a worker process too)."""
     import msgspec
 
-    from . import config, report, sim
+    from common import config
+    from . import report, sim
     sc = msgspec.convert(sc_dict, type=config.Scenario)
     d = Path(run_dir)
     if d.exists():
@@ -231,7 +232,7 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
     study dictionary."""
     import msgspec
 
-    from . import config
+    from common import config
     if not 0.0 <= loss <= 1.0:
         raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
     if ticks is not None:
@@ -397,7 +398,7 @@ def _print_summary(study: dict) -> None:
 def main(args) -> int:
     """``teleop study delay``; ``args`` as from ``add_arguments`` (missing ones take their
     defaults).  Returns the exit status."""
-    from . import config
+    from common import config
     g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
     what = g("what", "delay")
     if what != "delay":
@@ -418,7 +419,7 @@ def main(args) -> int:
 
 if __name__ == "__main__":
     import argparse
-    ap = argparse.ArgumentParser(prog="python -m common.study", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m harness.study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(ap)
     sys.exit(main(ap.parse_args()))

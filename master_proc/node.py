@@ -1,0 +1,58 @@
+"""The master process's node: ports, state, period and safety behaviour in one place.
+
+Ports: in ``slave_feedback`` (``schema.SlaveFeedback``), out ``master_command``
+(``schema.MasterCommand``).  Period: ``run.period_s``; ticks 0..N: tick k >= 1 consumes
+FB[k-1-d_sm] for tick k-1 (record row k-1); k < N publishes MC[k].  The device is the
+scenario's ``master.kind`` (``physical.make_master``).
+
+Safety: feedback lost (``safety.master_feedback_timeout_ticks``) or the slave reporting its
+safe state: no force is rendered (the human moves the master freely) until feedback returns.
+"""
+from __future__ import annotations
+
+from common.initial import initial_conditions
+from common.nodes import InputSpec, Node
+from common.schema import SlaveFeedback
+
+from .physical import make_master
+
+
+class MasterNode(Node):
+    name = "master"
+    outputs = ("master_command",)
+
+    def __init__(self, sc):
+        self.sc, self.m = sc, make_master(sc)
+        ic = initial_conditions(sc)
+        self.state = self.m.initial(ic.q0, ic.x0)
+        self.inputs = (InputSpec("slave_feedback", sc.links.slave_to_master, ic.slave_feedback.values(), 1),)
+        self.N = sc.run.ticks
+        self.first, self.last = 0, self.N
+        self.dt = sc.run.period_s
+        self.tmo = sc.safety.master_feedback_timeout_ticks
+        self._lag = 1 + self.inputs[0].delay
+
+    def needed(self, k):
+        return {"slave_feedback": k - self._lag} if k >= 1 else {}
+
+    def tick(self, k, inputs, ages):
+        row = None
+        if k >= 1:
+            fb = SlaveFeedback.from_values(inputs["slave_feedback"])
+            age = ages["slave_feedback"]
+            tmo = self.tmo
+            # no feedback, or the slave in its safe state: stop rendering force
+            render = not (tmo and age >= tmo) and not fb.slave_safe > 0.5
+            self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
+            self.rendering = render
+            row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
+        out = {"master_command": self.m.output(self.state, k).values()} if k < self.N else {}
+        return self.guard(k, out), row
+
+    rendering = True
+
+    def in_safe_state(self):
+        return not self.rendering
+
+    def columns(self):
+        return self.m.diag_columns() + ["master_feedback_lost", "age_slave_feedback_ticks"]
