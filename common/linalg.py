@@ -43,17 +43,8 @@ def solve(a: Mat, b: Vec) -> Vec:
     return tuple(x)
 
 
-def solve_t(a: Mat, b: Vec) -> Vec:
-    """Solve ``a^T x = b``."""
-    return solve(transpose(a), b)
-
-
 def transpose(a: Mat) -> Mat:
     return tuple(zip(*a))
-
-
-def matvec(a: Mat, x: Vec) -> Vec:
-    return tuple(sum(aij * xj for aij, xj in zip(row, x)) for row in a)
 
 
 def dot(x: Vec, y: Vec) -> float:
@@ -63,9 +54,3 @@ def dot(x: Vec, y: Vec) -> float:
 def norm(x: Vec) -> float:
     return math.sqrt(sum(a * a for a in x))
 
-
-def angle_between(u: Vec, v: Vec) -> float:
-    """Angle in radians between two non-zero vectors (robust near 0 and pi)."""
-    cross = u[0] * v[1] - u[1] * v[0] if len(u) == 2 else norm(
-        (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]))
-    return math.atan2(abs(cross), dot(u, v))

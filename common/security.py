@@ -68,6 +68,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
+from .nodes import NAMES
+
 __all__ = [
     "PROCESSES",
     "OBSERVER",
@@ -85,7 +87,7 @@ __all__ = [
 ]
 
 KEY_ROOT = "teleop"
-PROCESSES = ("plant", "slave", "master")
+PROCESSES = NAMES
 OBSERVER = "observer"
 USERS = PROCESSES + (OBSERVER,)
 AUTH_MODES = ("usrpwd", "tls")

@@ -54,9 +54,10 @@ from pathlib import Path
 import numpy as np
 
 from common import rtclock
+from common.config import DEFAULT_SCENARIO
+from common.nodes import NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENARIO = ROOT / "scenarios" / "paper.toml"
 
 PERIOD_NS = 1_000_000                 # 1 kHz, like the emulator
 HDR_LOWEST_NS = 1
@@ -1272,7 +1273,7 @@ def histogram_series(raw_floors: dict, out: Path) -> tuple[dict, dict]:
     timings = {}
     for cond in ("realtime_idle", "realtime_load"):
         d = out / "emulator" / cond
-        for nm in ("plant", "slave", "master"):
+        for nm in NAMES:
             t = _read_timing(d, nm) if d.exists() else None
             if t is not None:
                 timings[(cond, nm)] = t
@@ -1280,7 +1281,7 @@ def histogram_series(raw_floors: dict, out: Path) -> tuple[dict, dict]:
                        ("wait_us", "input wait (drain) time")):
         g = f"emulator_{col[:-3]}"
         panels = {}
-        for nm in ("plant", "slave", "master"):
+        for nm in NAMES:
             named = {f"{cond[9:]}": timings[(cond, nm)][col] for cond in ("realtime_idle", "realtime_load")
                      if (cond, nm) in timings and col in timings[(cond, nm)]}
             if named and col == "lateness_us" and loopv("loop_3") is not None:

@@ -6,7 +6,6 @@ Exit status of sim, start and report: the run's verdict (0 ok; docs/realtime.md)
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -53,24 +52,8 @@ def cmd_sim(args) -> int:
 
 
 def _print_metrics(m):
-    from .verdict import banner
-    lines = banner(m) if "verdict" in m else []
-    for line in lines:
-        print(line)
-    keys = ["pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
-            "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
-            "constraint_violation_max_mm", "contact_force_min_n", "contact_lost_ticks"]
-    for k in keys:
-        v = m.get(k)
-        print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
-    print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
-                                             for k, v in m["grad_angle_err_deg"].items()})
-    if m.get("metrics_note"):
-        print(f"  NOTE: {m['metrics_note']}")
-    if m.get("partial"):
-        print(f"  PARTIAL RUN: {m.get('partial_reason')}")
-    if lines and m["verdict"] != "ok":
-        print(f"VERDICT: {m['verdict']} (see above; exit status {m['exit_status']})")
+    from .report import print_metrics     # lazily: report brings matplotlib
+    print_metrics(m)
 
 
 def cmd_report(args) -> int:

@@ -17,32 +17,34 @@ import signal
 import struct
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import msgspec
 import numpy as np
 
 from common import config, schema
-from . import sim
-from .cli import DEFAULT_SCENARIO
-from .compare import diff_runs
 from common.nodes import NAMES
 from common.record import read_table, to_arrays
 from common.rtclock import monotonic_ns
+
+from . import sim
+from .compare import diff_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _spawn(sc_path, run_id, out, mode, ticks):
+    """The three processes as ``teleop start`` starts them (``startall._cmd``)."""
+    from .startall import _cmd
+    args = SimpleNamespace(scenario=sc_path, mode=mode, transport="unixsock", ticks=ticks,
+                           viewer=False, sched_fifo=0)
     procs = {}
     for n in NAMES:
         log = open(Path(out) / f"{n}.log", "w")
-        procs[n] = subprocess.Popen(
-            [sys.executable, "-m", f"{n}_proc", "--scenario", str(sc_path), "--run-id", run_id,
-             "--out", str(out), "--mode", mode, "--ticks", str(ticks), "--peer-timeout", "20",
-             "--join-timeout", "60"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        procs[n] = subprocess.Popen(_cmd(n, args, run_id, out, 20, 60), stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
     return procs
 
 
@@ -317,7 +319,7 @@ def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
     meta = json.loads((out / "meta_slave.json").read_text())
     rej = meta["timing"]["inputs"]["joint_state"]["rejected"]
     sc = config.load(sc_path)
-    sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+    sc = config.with_ticks(sc, ticks)
     ref = workdir / "bad-input-ref"
     sim.run_reference(sc, ref, progress=False)
     from .startall import write_run_summary
@@ -340,8 +342,7 @@ def watchdog_fault(sc, link: str, column: str, timeout_attr: str, workdir: Path,
     run, deterministic): the watchdog must switch at the exact tick."""
     ch = msgspec.convert({"loss": {"kind": "window", "from_tick": start, "to_tick": start + length}},
                          type=config.Channel)
-    sc2 = config.replace(sc, channel=msgspec.structs.replace(sc.channel, **{link: ch}),
-                         run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+    sc2 = config.with_ticks(config.replace(sc, channel=msgspec.structs.replace(sc.channel, **{link: ch})), ticks)
     out = workdir / f"watchdog-{link}"
     sim.run_reference(sc2, out, progress=False)
     t, complete = read_table(out / "record.arrows")

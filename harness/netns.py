@@ -46,9 +46,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
+
+from common.nodes import NAMES
 
 ROOT = Path(__file__).resolve().parent.parent
-NAMES = ("plant", "slave", "master")          # == common.nodes.NAMES (not imported: keep this light)
 SIDE = {"master": "m", "plant": "s", "slave": "s"}
 #: the links that cross the veth pair (the others stay inside the slave-side namespace)
 CROSSING = {"master_command": "master -> slave", "slave_feedback": "slave -> master"}
@@ -352,15 +354,13 @@ def cleanup(run_id: str) -> list[str]:
 # --------------------------------------------------------------------------- the run
 
 def process_cmd(name: str, args, run_id: str, out: Path, eps: dict[str, str]) -> list[str]:
-    c = [sys.executable, "-m", f"{name}_proc", "--scenario", str(args.scenario), "--run-id", run_id,
-         "--out", str(out), "--mode", args.mode, "--transport", "tcp", "--allow-remote",
-         "--peer-timeout", str(args.peer_timeout), "--join-timeout", str(args.join_timeout)]
+    """``teleop start``'s command line of process ``name`` (``startall._cmd``) over TCP on the
+    veth pair: ``--allow-remote`` and every process's ``--endpoint``."""
+    from .startall import _cmd
+    a = SimpleNamespace(**{**vars(args), "transport": "tcp", "viewer": False})
+    c = _cmd(name, a, run_id, out, args.peer_timeout, args.join_timeout) + ["--allow-remote"]
     for n in NAMES:
         c += ["--endpoint", f"{n}={eps[n]}"]
-    if args.ticks:
-        c += ["--ticks", str(args.ticks)]
-    if args.sched_fifo:
-        c += ["--sched-fifo", str(args.sched_fifo)]
     return c
 
 
@@ -502,7 +502,7 @@ def run(args) -> int:
             try:
                 from . import report
                 m = report.report(out, figs=not args.no_figures)
-                from .cli import _print_metrics
+                from .report import print_metrics as _print_metrics
                 _print_metrics(m)
             except Exception as e:
                 log(f"netns: no report: {e}")
@@ -516,7 +516,7 @@ def _raise_interrupt(*_):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .cli import DEFAULT_SCENARIO
+    from common.config import DEFAULT_SCENARIO
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--run-id", help="run id (also names the namespaces tl-<id>-m / tl-<id>-s)")
     p.add_argument("--out", help="run directory (default runs/<run-id>)")

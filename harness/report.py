@@ -5,8 +5,9 @@ import json
 from pathlib import Path
 
 from common import config
-from . import figures, metrics, verdict
 from common.record import merge_on_tick, read_table, to_arrays
+
+from . import figures, metrics, verdict
 
 
 def load_run(run_dir: str | Path):
@@ -87,3 +88,24 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
         if timing:
             figures.timing_figure(timing, d / "figures" / "timing.png", m["mode"])
     return m
+
+
+def print_metrics(m):
+    """The verdict banner and the headline metrics of a run (``teleop sim/start/report``)."""
+    lines = verdict.banner(m) if "verdict" in m else []
+    for line in lines:
+        print(line)
+    keys = ["pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
+            "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
+            "constraint_violation_max_mm", "contact_force_min_n", "contact_lost_ticks"]
+    for k in keys:
+        v = m.get(k)
+        print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
+    print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
+                                             for k, v in m["grad_angle_err_deg"].items()})
+    if m.get("metrics_note"):
+        print(f"  NOTE: {m['metrics_note']}")
+    if m.get("partial"):
+        print(f"  PARTIAL RUN: {m.get('partial_reason')}")
+    if lines and m["verdict"] != "ok":
+        print(f"VERDICT: {m['verdict']} (see above; exit status {m['exit_status']})")

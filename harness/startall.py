@@ -306,7 +306,7 @@ def main(args) -> int:
                           keep_awake=args.keep_awake_resolved)
         from . import report
         m = report.report(out, figs=not args.no_figures)
-        from .cli import _print_metrics
+        from .report import print_metrics as _print_metrics
         _print_metrics(m)
         print(f"metrics: {out / 'metrics.json'}   figures: {out / 'figures'}")
         # the exit status is the verdict's (harness.verdict: 0 only for ok)

@@ -31,6 +31,8 @@ import time
 import warnings
 from pathlib import Path
 
+from common.config import DEFAULT_SCENARIO
+
 DEFAULT_DELAYS = "0,5,10,20,50,100,200"
 DEFAULT_MASTERS = "ideal,physical"
 MASTERS = ("ideal", "physical", "literal")
@@ -39,7 +41,6 @@ BOUNDS = {"pos_err_rms_mm": 0.1, "force_err_rms_n": 0.5, "transparency_err_rms_n
 FORCE_BLOWUP_N = 100.0          # force error above this: diverged (lambda_sd <= 60 N)
 FINITE_COLUMNS = ("x_m_m_0", "x_m_m_1", "lambda_v_n", "x_s_m_0", "x_s_m_1", "lambda_s_n",
                   "lambda_hat_n", "q_m_rad_0", "q_m_rad_1")
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 REFERENCE_NOTE = ("in-process reference runs (harness.sim.run_reference): equal bit for bit to "
                   "the lock-step three-process run of the same scenario")
 
@@ -230,13 +231,11 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                 keep_records: bool = False, scenario_path: str | None = None) -> dict:
     """Run the sweep, write ``study.json`` and ``delay_study.png`` in ``out``; return the
     study dictionary."""
-    import msgspec
-
     from common import config
     if not 0.0 <= loss <= 1.0:
         raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
     if ticks is not None:
-        sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+        sc = config.with_ticks(sc, ticks)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dt = sc.run.period_s

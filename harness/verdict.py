@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.nodes import NAMES
+
 FRESH_MIN = 0.99
 AFTER_STALL_S = 0.12     # a transient watchdog this soon after a host stall is the stall's
 OVERRUNS_PER_10K = 10
@@ -98,7 +100,7 @@ def record_events(a: dict, period_s: float) -> list[dict]:
 def _process_records(d: Path) -> dict[str, dict]:
     from common.record import read_table, to_arrays
     recs = {}
-    for p in ("plant", "slave", "master"):
+    for p in NAMES:
         f = d / f"record_{p}.arrows"
         if f.exists():
             try:
@@ -195,7 +197,7 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
 
 def read_metas(d: Path) -> dict:
     metas = {}
-    for p in ("plant", "slave", "master"):
+    for p in NAMES:
         f = d / f"meta_{p}.json"
         if f.exists():
             try:

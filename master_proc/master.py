@@ -67,16 +67,6 @@ def virtual_surface(jhat: Vec, jhat_dot: Vec, x_sd: Vec, xd_sd: Vec, xdd_sd: Vec
     return phi, phid, phidd
 
 
-def master_torque(terms, qdd_m: Vec, jv: Vec, k_Fv: float, k_Fiv: float, dlam_vs: float,
-                  dF_vs: float) -> Vec:
-    """(31): tau_m = H qdd_m + C qd_m + D qd_m + g - Jhat_v^T (k_Fv dlam_vs + k_Fiv dF_vs),
-    ``terms`` = arm.terms(q_m, qd_m).  Used by physical master models; the ideal master
-    never evaluates it because (31) cancels the device dynamics exactly."""
-    Hq = tuple(sum(h * a for h, a in zip(row, qdd_m)) for row in terms.H)
-    s = k_Fv * dlam_vs + k_Fiv * dF_vs
-    return tuple(a + b - j * s for a, b, j in zip(Hq, terms.N, jv))
-
-
 def human_intent(arm, path, force, elbow: int, t: float):
     """What the operator wants at time t (34)-(36): desired tip x_d, joints q_d = IK(x_d),
     joint velocity qd_d = J(q_d)^-1 xd_d and desired force lambda_sd (87)."""

@@ -25,11 +25,10 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from common import security  # noqa: E402
-from common.rtclock import monotonic_ns, sleep_until_ns  # noqa: E402
-from common.transport import Bus, free_tcp_port, mesh_endpoints, redact  # noqa: E402
+from common import security
+from common.rtclock import monotonic_ns, sleep_until_ns
+from common.transport import Bus, free_tcp_port, mesh_endpoints, redact
+from conftest import ROOT
 
 N = 40                     # messages per sender
 WAIT_S = 10.0              # hang guard for positive waits (never asserted on)

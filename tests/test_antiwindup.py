@@ -1,7 +1,6 @@
 """Anti-windup: once the plant reports its brake (``plant_safe`` in the joint state), the
 slave freezes observer, estimator and integrators instead of integrating against an arm that
 no longer obeys it, so a braked run stays finite and ends in a defined state."""
-from pathlib import Path
 
 import numpy as np
 
@@ -11,9 +10,7 @@ from common.record import read_table, to_arrays
 from harness import faults, sim
 from master_proc.node import MasterNode
 from slave_proc.node import SlaveNode
-
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
+from conftest import PAPER
 
 
 def test_slave_freezes_when_the_plant_brakes_and_stays_finite_for_5_s(tmp_path):

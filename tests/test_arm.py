@@ -11,9 +11,8 @@ import math
 import numpy as np
 import pytest
 
-
-from common.arm import ArmTerms, PlanarArm  # noqa: E402
-from common.linalg import solve  # noqa: E402
+from common.arm import ArmTerms, PlanarArm
+from common.linalg import solve
 
 pin = pytest.importorskip("pinocchio")
 

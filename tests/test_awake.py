@@ -10,8 +10,7 @@ from pathlib import Path
 import pytest
 
 from harness import awake
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 
 
 def test_decide_follows_the_mode_and_the_machine(monkeypatch):

@@ -13,10 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from harness import bench  # noqa: E402
-from harness.bench import LATENCY_KEYS  # noqa: E402
+from harness import bench
+from harness.bench import LATENCY_KEYS
 
 HDR_REL = 2e-3        # 3 significant digits: a reported value is within 1/1000 above the sample
 

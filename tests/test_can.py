@@ -17,10 +17,10 @@ import can
 import pytest
 
 from common import canio, schema
-from harness import canserver
 from common.rtclock import monotonic_ns
+from harness import canserver
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parent.parent
 SOCKETCAN_OK, SOCKETCAN_WHY = canio.socketcan_available("vcan0")
 
 

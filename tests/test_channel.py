@@ -6,19 +6,17 @@ import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 
 from common import config
-from harness import sim
 from common.channel import ChannelModel, LinkReceiver
+from harness import sim
 from harness.compare import diff_runs
+from conftest import PAPER
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
 N = 200_000
 
 

@@ -13,15 +13,13 @@ import pathlib
 import numpy as np
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
 from common import config
-from harness import report, sim  # noqa: E402
-from harness.compare import compare_runs  # noqa: E402
-from common.record import read_table, to_arrays  # noqa: E402
-from harness.system import build  # noqa: E402
+from common.record import read_table, to_arrays
+from harness import report, sim
+from harness.compare import compare_runs
+from harness.system import build
+from conftest import PAPER
 
-PAPER = _ROOT / "scenarios" / "paper.toml"
 SHORT = 500
 
 

@@ -15,8 +15,8 @@ import pytest
 from common import config
 from harness.cli import main as teleop
 from harness.compare import compare_runs, diff_runs
+from conftest import PAPER
 
-PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 N = 10000                                  # the paper scenario's ticks (10 s at 1 ms)
 SIGNALS = ("lambda_s_n", "lambda_hat_n", "x_s_m_0", "x_s_m_1", "q_s_rad_0")
 

@@ -9,18 +9,14 @@ from __future__ import annotations
 import copy
 import json
 import math
-import pathlib
 import tomllib
 
 import msgspec
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-from common import config  # noqa: E402
-from common.config import ScenarioError  # noqa: E402
-
-PAPER = _ROOT / "scenarios" / "paper.toml"
+from common import config
+from common.config import ScenarioError
+from conftest import PAPER
 
 
 # --------------------------------------------------------------------------- helpers

@@ -30,12 +30,11 @@ import time
 import numpy as np
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-from common import config  # noqa: E402
-from harness.continuous import OUTPUT_COLUMNS, simulate_continuous  # noqa: E402
-from common.record import read_table, to_arrays  # noqa: E402
-from harness.sim import run_reference  # noqa: E402
+from common import config
+from common.record import read_table, to_arrays
+from harness.continuous import OUTPUT_COLUMNS, simulate_continuous
+from harness.sim import run_reference
+from conftest import ROOT
 
 T_END = 3.0          # s, the paper scenario shortened (its path and force run over 10 s)
 T_CHECK = 1.0        # s, compare after the initial transient
@@ -54,7 +53,7 @@ TOL = {
 
 
 def _scenario(period_s: float = 0.001):
-    sc = config.load(_ROOT / "scenarios" / "paper.toml")
+    sc = config.load(ROOT / "scenarios" / "paper.toml")
     return config.replace(sc, run=config.Run(name="continuous-check", period_s=period_s,
                                              duration_s=T_END, flush_ticks=1000))
 

@@ -8,18 +8,15 @@ d alpha/dt = -c sin(alpha); a fine explicit-Euler integration and scipy's DOP853
 from __future__ import annotations
 
 import math
-import pathlib
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
+from common import config
+from slave_proc.estimator import GradientEstimator
+from conftest import PAPER
 
-from common import config  # noqa: E402
-from slave_proc.estimator import GradientEstimator  # noqa: E402
-
-PAPER = _ROOT / "scenarios" / "paper.toml"
 DT = 1e-3
 
 

@@ -1,17 +1,14 @@
 """Watchdogs (exact transition ticks in the deterministic schedule), bad input injected
 into a lock-step run (never applied: the run stays bit-identical), and a killed process in
 real time (survivors reach their safe states and exit naming it)."""
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common import config
-from harness import faults
 from common.record import read_table, to_arrays
-
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
+from harness import faults
+from conftest import PAPER
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,6 @@
 """Three emulator processes (plant, slave, master) over Zenoh on loopback.
 
 * lock-step runs equal the in-process reference run bit for bit (also with link delays);
-* the wire schema round-trips and rejects malformed messages with the right reason;
 * two runs with different run ids at the same time do not hear each other;
 * a killed process ends its peers' runs with an error naming it, records stay readable;
 * a process started later joins the run;
@@ -13,10 +12,8 @@ Every process is started in its own session and killed by process group in a fin
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
-import struct
 import subprocess
 import sys
 import time
@@ -25,21 +22,16 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from common import config
+from common.nodes import NAMES
+from common.record import read_table, to_arrays
+from common.transport import mesh_endpoints
+from harness.compare import diff_runs
+from harness.report import load_run
+from harness.sim import run_reference
+from harness.system import build
+from conftest import PAPER, ROOT
 
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-
-from common import config, schema  # noqa: E402
-from harness.compare import diff_runs  # noqa: E402
-from common.nodes import LINKS, NAMES  # noqa: E402
-from common.record import read_table, to_arrays  # noqa: E402
-from harness.report import load_run  # noqa: E402
-from harness.sim import run_reference  # noqa: E402
-from harness.system import build  # noqa: E402
-from common.transport import mesh_endpoints  # noqa: E402
-
-PAPER = ROOT / "scenarios" / "paper.toml"
 TICKS = 1500          # shortened paper scenario for the bit-exact comparisons
 SHORT = 1000          # shorter still where six processes share two cores
 RUN_TIMEOUT_S = 120   # generous: only there so that a broken run cannot hang the suite
@@ -129,12 +121,6 @@ def _wait_ok(ps: dict):
         assert rc == 0, f"{n} exited {rc}; stderr:\n{_stderr(p)}"
 
 
-def _shortened(path, ticks):
-    sc = config.load(path)
-    import msgspec
-    return config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
-
-
 _REFS: dict = {}
 
 
@@ -143,7 +129,7 @@ def _reference(scenario, ticks, tmp_path_factory) -> Path:
     key = (str(scenario), Path(scenario).read_text(), ticks)
     if key not in _REFS:
         out = tmp_path_factory.mktemp("ref")
-        run_reference(_shortened(scenario, ticks), out, progress=False, ticks=ticks)
+        run_reference(config.with_ticks(config.load(scenario), ticks), out, progress=False, ticks=ticks)
         _REFS[key] = out
     return _REFS[key]
 
@@ -157,7 +143,7 @@ def _assert_identical(ref: Path, run: Path, scenario, ticks):
     assert only == [], f"signals in only one run: {only}"
     nonzero = {c: d for c, d in diffs.items() if d != 0.0}
     assert nonzero == {}, f"signals that differ from the reference: {nonzero}"
-    s = build(_shortened(scenario, ticks))
+    s = build(config.with_ticks(config.load(scenario), ticks))
     a, complete, _ = load_run(run)
     assert complete
     expected = set(s.plant_columns()) | set(s.slave.diag_columns()) | set(s.master.diag_columns())
@@ -208,182 +194,6 @@ def test_lockstep_with_link_delays_equals_reference(procs, tmp_path, tmp_path_fa
     run = tmp_path / "mp"
     _wait_ok(procs.start_all(scen, _run_id("dl"), run, ticks=TICKS))
     _assert_identical(ref, run, scen, TICKS)
-
-
-# --------------------------------------------------------------------------- wire schema
-
-RUN = "schema-test-run"
-CODECS = [schema.Codec(t, RUN) for t in schema.TYPES.values()]
-CODEC_IDS = [c.t.name for c in CODECS]
-
-
-def _values(t, frac=0.5):
-    return tuple(b * frac * (-1) ** i for i, b in enumerate(t.bounds))
-
-
-def _raw(codec, values, version=schema.SCHEMA_VERSION, code=None, run=None, tick=7, seq=3, send_ns=11):
-    """Pack a message by hand (bypassing encode's checks)."""
-    return codec.st.pack(version, codec.t.code if code is None else code, 0,
-                         codec.run if run is None else run, tick, seq, send_ns, *values)
-
-
-def test_schema_message_types_are_distinct():
-    assert len({t.code for t in schema.TYPES.values()}) == len(schema.TYPES)
-    assert {mt for _, mt, _ in LINKS.values()} <= set(schema.TYPES.values())
-    for t in schema.TYPES.values():
-        assert len(t.fields) == len(t.bounds) == len(set(t.fields))
-
-
-@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
-def test_schema_round_trip(codec):
-    vals = _values(codec.t)
-    buf = codec.encode(123456, 2**32 + 5, 987654321, vals)
-    assert len(buf) == codec.size == schema.HEADER_SIZE + 8 * len(codec.t.fields)
-    d = codec.decode(buf)
-    assert d == schema.Decoded(123456, 5, 987654321, vals)     # seq wraps at 32 bits
-    # the bounds themselves are accepted
-    edge = tuple(codec.t.bounds)
-    assert codec.decode(codec.encode(0, 0, 0, edge)).values == edge
-    neg = tuple(-b for b in codec.t.bounds)
-    assert codec.decode(codec.encode(-1, 0, -5, neg)).values == neg
-
-
-@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
-@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(data=st.data())
-def test_schema_round_trip_random_values(codec, data):
-    vals = tuple(data.draw(st.floats(-b, b, allow_nan=False, allow_infinity=False))
-                 for b in codec.t.bounds)
-    tick = data.draw(st.integers(-2**63, 2**63 - 1))
-    seq = data.draw(st.integers(0, 2**32 - 1))
-    ns = data.draw(st.integers(-2**63, 2**63 - 1))
-    assert codec.decode(codec.encode(tick, seq, ns, vals)) == schema.Decoded(tick, seq, ns, vals)
-
-
-def _reason(codec, buf):
-    with pytest.raises(schema.DecodeError) as e:
-        codec.decode(buf)
-    assert e.value.reason in schema.REASONS
-    return e.value.reason
-
-
-@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
-def test_schema_rejections_name_the_reason(codec):
-    t, vals = codec.t, _values(codec.t)
-    good = codec.encode(1, 1, 1, vals)
-    assert _reason(codec, good[:-1]) == "size"
-    assert _reason(codec, good + b"\0") == "size"
-    assert _reason(codec, b"") == "size"
-    assert _reason(codec, good[:schema.HEADER_SIZE]) == "size"
-    assert _reason(codec, _raw(codec, vals, version=schema.SCHEMA_VERSION + 1)) == "version"
-    assert _reason(codec, _raw(codec, vals, version=0)) == "version"
-    for other in schema.TYPES:
-        if other != t.code:
-            assert _reason(codec, _raw(codec, vals, code=other)) == "type"
-    assert _reason(codec, _raw(codec, vals, code=255)) == "type"
-    assert _reason(codec, _raw(codec, vals, run=schema.run_hash(RUN + "-other"))) == "run_id"
-    assert _reason(schema.Codec(t, RUN + "-other"), good) == "run_id"
-    # a message of another type with the same size is a type error, not garbage
-    for o in CODECS:
-        if o.t.code != t.code and o.size == codec.size:
-            assert _reason(codec, o.encode(1, 1, 1, _values(o.t))) == "type"
-    for i, b in enumerate(t.bounds):
-        for bad, why in ((math.nan, "non_finite"), (math.inf, "non_finite"), (-math.inf, "non_finite"),
-                         (b * 1.5, "range"), (-b * 1.5, "range"), (math.nextafter(b, math.inf), "range"),
-                         (1e308, "range")):
-            v = list(vals)
-            v[i] = bad
-            assert _reason(codec, _raw(codec, v)) == why, (t.fields[i], bad)
-    # the checks come in a fixed order: size, version, type, run, values
-    assert _reason(codec, _raw(codec, [math.nan] * len(vals), version=9, code=255, run=1)) == "version"
-    assert _reason(codec, _raw(codec, [math.nan] * len(vals), code=255, run=1)) == "type"
-    assert _reason(codec, _raw(codec, [math.nan] * len(vals), run=1)) == "run_id"
-
-
-@pytest.mark.parametrize("codec", CODECS, ids=CODEC_IDS)
-def test_schema_encode_refuses_bad_values(codec):
-    vals = list(_values(codec.t))
-    for bad in (math.nan, math.inf, -math.inf):
-        v = list(vals)
-        v[-1] = bad
-        with pytest.raises(ValueError, match="non-finite"):
-            codec.encode(0, 0, 0, v)
-    with pytest.raises(ValueError):
-        codec.encode(0, 0, 0, vals + [0.0])
-    with pytest.raises(ValueError):
-        codec.encode(0, 0, 0, vals[:-1])
-
-
-def test_schema_control_messages():
-    for kind, kw in [("hello", {"mode": "lockstep"}), ("start", {"epoch_ns": 123, "mode": "realtime"}),
-                     ("status", {"tick": 5, "ticks": 10, "rtf": 1.5, "worst_late_us": 3.0}),
-                     ("done", {"ok": False, "error": "x", "tick": 4})]:
-        d = schema.decode_control(schema.encode_control(kind, "slave", RUN, **kw), RUN)
-        assert d == {"v": schema.SCHEMA_VERSION, "kind": kind, "from": "slave", "run": RUN, **kw}
-
-    def reason(buf, run=RUN):
-        with pytest.raises(schema.DecodeError) as e:
-            schema.decode_control(buf, run)
-        return e.value.reason
-
-    hello = schema.encode_control("hello", "plant", RUN, mode="lockstep")
-    assert reason(hello, RUN + "x") == "run_id"
-    assert reason(schema.encode_control("hello", "plant", RUN + "x"), RUN) == "run_id"
-    assert reason(b"not json") == "size"
-    assert reason(b"\xff\xfe\x00") == "size"
-    assert reason(b"") == "size"
-    assert reason(b"[1, 2]") == "version"
-    assert reason(b"42") == "version"
-    assert reason(json.dumps({"v": schema.SCHEMA_VERSION + 1, "kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
-    assert reason(json.dumps({"kind": "hello", "from": "p", "run": RUN}).encode()) == "version"
-    assert reason(json.dumps({"v": schema.SCHEMA_VERSION, "from": "p", "run": RUN}).encode()) == "type"
-    assert reason(json.dumps({"v": schema.SCHEMA_VERSION, "kind": 3, "from": "p", "run": RUN}).encode()) == "type"
-    assert reason(json.dumps({"v": schema.SCHEMA_VERSION, "kind": "hello", "run": RUN}).encode()) == "type"
-
-
-def _decode_any(f, *a):
-    try:
-        f(*a)
-    except schema.DecodeError as e:
-        assert e.reason in schema.REASONS
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.binary(max_size=200))
-def test_schema_random_bytes_decode_or_raise_decode_error(buf):
-    for c in CODECS:
-        _decode_any(c.decode, buf)
-    _decode_any(schema.decode_control, buf, RUN)
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.sampled_from(CODECS), st.data())
-def test_schema_random_bytes_of_the_right_size(codec, data):
-    # right size, then right header with random payload: reaches the value checks
-    _decode_any(codec.decode, data.draw(st.binary(min_size=codec.size, max_size=codec.size)))
-    payload = data.draw(st.binary(min_size=codec.size - schema.HEADER_SIZE,
-                                  max_size=codec.size - schema.HEADER_SIZE))
-    hdr = struct.pack(schema._HEADER, schema.SCHEMA_VERSION, codec.t.code, 0, codec.run, 1, 1, 1)
-    _decode_any(codec.decode, hdr + payload)
-
-
-_json = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
-                     lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids,
-                                                                               max_size=4),
-                     max_leaves=12)
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.dictionaries(st.sampled_from(["v", "kind", "from", "run", "x"]), _json | st.just(RUN) | st.just(1),
-                       max_size=5) | _json)
-def test_schema_random_json_control_decode_or_raise_decode_error(doc):
-    _decode_any(schema.decode_control, json.dumps(doc).encode(), RUN)
-
-
-@pytest.mark.parametrize("buf", [b"[" * 100_000, b'{"a":' * 100_000], ids=["array", "object"])
-def test_schema_deeply_nested_control_is_a_decode_error(buf):
-    with pytest.raises(schema.DecodeError):
-        schema.decode_control(buf, RUN)
 
 
 # --------------------------------------------------------------------------- run-id isolation

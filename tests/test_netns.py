@@ -27,13 +27,11 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from common.nodes import NAMES
+from harness import netns
+from harness.compare import diff_runs
+from conftest import PAPER, ROOT
 
-from harness import netns  # noqa: E402
-from harness.compare import diff_runs  # noqa: E402
-from common.nodes import NAMES  # noqa: E402
-
-PAPER = ROOT / "scenarios" / "paper.toml"
 TICKS = 500
 RUN_TIMEOUT_S = 75      # only there so that a broken run cannot hang the suite
 

@@ -9,20 +9,16 @@ steady state at rest against the contact plant; numpy for (18).
 """
 from __future__ import annotations
 
-import pathlib
-
 import numpy as np
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
+from common import config
+from common.arm import PlanarArm
+from harness.system import build
+from slave_proc.controller import MasterCommand
+from slave_proc.observer import GPIObserver, ObserverState, force_estimate
+from conftest import PAPER
 
-from common import config  # noqa: E402
-from common.arm import PlanarArm  # noqa: E402
-from harness.system import build  # noqa: E402
-from slave_proc.controller import MasterCommand  # noqa: E402
-from slave_proc.observer import GPIObserver, ObserverState, force_estimate  # noqa: E402
-
-PAPER = _ROOT / "scenarios" / "paper.toml"
 DT = 1e-3
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import pathlib
 import signal
 import subprocess
 import sys
@@ -22,19 +21,17 @@ import msgspec
 import numpy as np
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
 from common import config
-from harness import report, sim  # noqa: E402
-from harness.compare import diff_runs  # noqa: E402
-from harness.report import load_run  # noqa: E402
-from harness.system import build  # noqa: E402
-from master_proc.master import IdealMaster  # noqa: E402
-from master_proc.physical import (HAPTIC_DEVICE, PhysicalMaster, linear_update_matrix,  # noqa: E402
+from harness import report, sim
+from harness.compare import diff_runs
+from harness.report import load_run
+from harness.system import build
+from master_proc.master import IdealMaster
+from master_proc.physical import (HAPTIC_DEVICE, PhysicalMaster, linear_update_matrix,
                                   normal_mode, spectral_radius, variant_matrix)
-from slave_proc.controller import MasterCommand, SlaveFeedback  # noqa: E402
+from slave_proc.controller import MasterCommand, SlaveFeedback
+from conftest import PAPER, ROOT
 
-PAPER = _ROOT / "scenarios" / "paper.toml"
 TICKS = 3000            # 3 s: metrics over t in [1, 3] s
 KEYS = ("pos_err_rms_mm", "force_err_rms_n", "transparency_err_rms_n", "force_err_max_n")
 
@@ -331,7 +328,7 @@ def test_lockstep_physical_master_with_delays_equals_reference(tmp_path):
         p = subprocess.Popen([sys.executable, "-m", "harness.cli", "start", "--scenario", str(scen),
                               "--mode", "lockstep", "--ticks", str(ticks), "--out", str(run),
                               "--run-id", f"tmpphys{uuid.uuid4().hex[:8]}", "--no-figures"],
-                             cwd=_ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True)
         try:
             rc = p.wait(180)          # only so that a broken run cannot hang the suite

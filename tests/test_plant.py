@@ -10,20 +10,17 @@ same plant.  All randomness is seeded.
 from __future__ import annotations
 
 import math
-import pathlib
 
 import numpy as np
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
+from common import config
+from common.arm import PlanarArm
+from common.surface import Circle, Plane
+from harness.system import build
+from plant_proc.plant import ContactPlant, PlantState
+from conftest import PAPER
 
-from common import config  # noqa: E402
-from common.arm import PlanarArm  # noqa: E402
-from common.surface import Circle, Plane  # noqa: E402
-from harness.system import build  # noqa: E402
-from plant_proc.plant import ContactPlant, PlantState  # noqa: E402
-
-PAPER = _ROOT / "scenarios" / "paper.toml"
 DT = 1e-3
 
 

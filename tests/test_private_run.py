@@ -35,8 +35,8 @@ import pytest
 
 from common import transport as tp
 from common.nodes import NAMES
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 TELEOP = [sys.executable, "-m", "harness.cli"]
 
 

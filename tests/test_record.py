@@ -9,20 +9,16 @@ from __future__ import annotations
 
 import json
 import os
-import pathlib
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
 from common import config
-from harness import report, sim  # noqa: E402
-from common.record import Recorder, merge_on_tick, read_table, to_arrays  # noqa: E402
-
-PAPER = _ROOT / "scenarios" / "paper.toml"
+from common.record import Recorder, merge_on_tick, read_table, to_arrays
+from harness import report, sim
+from conftest import PAPER
 
 
 def rows(n: int, start: int = 0):

@@ -22,8 +22,8 @@ import pytest
 
 from common.record import Recorder, read_table, to_arrays
 from common.ring import RingRecorder, read_ring_summary
+from conftest import ROOT
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
 COLS = ["a_m", "b_n", "c"]
 SPECIAL = [np.nan, np.inf, -np.inf, -0.0, 5e-324, 1.7976931348623157e308, -1e-300]
 
@@ -301,9 +301,9 @@ def test_producer_sigkill_loses_nothing_and_leaks_nothing(tmp_path):
     p = tmp_path / "r.arrows"
     n = 5000
     shm_before = shm_entries()
-    env = {**os.environ, "PYTHONPATH": str(_ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     prod = subprocess.Popen([sys.executable, "-c", PRODUCER, str(p), str(n)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, cwd=_ROOT, env=env)
+                            stderr=subprocess.PIPE, cwd=ROOT, env=env)
     try:
         out, err = prod.communicate(timeout=60)     # stderr stays open until the writer exits
     finally:

@@ -12,8 +12,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 CODE = ("import json, os, sys; from common import rtclock\n"
         "try:\n"
         "    r = rtclock.apply_rt(sys.argv[1], 'slave')\n"

@@ -6,14 +6,12 @@ import os
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from common import rtclock  # noqa: E402
-from common.rtclock import PeriodicTimer, monotonic_ns, sleep_until_ns  # noqa: E402
+from common import rtclock
+from common.rtclock import PeriodicTimer, monotonic_ns, sleep_until_ns
+from conftest import ROOT
 
 PERIOD = 1_000_000  # 1 ms
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from harness import soak
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 300          # only there so that a broken soak cannot hang the suite
 
 

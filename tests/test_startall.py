@@ -19,16 +19,14 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 from common import config
-from harness import report  # noqa: E402
-from common.nodes import NAMES  # noqa: E402
-from common.record import read_table, to_arrays  # noqa: E402
-from harness.sim import run_reference  # noqa: E402
-from common.transport import mesh_endpoints  # noqa: E402
+from common.nodes import NAMES
+from common.record import read_table, to_arrays
+from common.transport import mesh_endpoints
+from harness import report
+from harness.sim import run_reference
+from conftest import PAPER, ROOT
 
-PAPER = ROOT / "scenarios" / "paper.toml"
 TICKS = 800
 LONG = 100_000          # a run far longer than the test: it is stopped mid-run
 TIMEOUT_S = 120         # generous: only there so that a broken run cannot hang the suite
@@ -206,9 +204,7 @@ _REF: dict = {}
 
 def _reference(tmp_path_factory, ticks=TICKS):
     if ticks not in _REF:
-        import msgspec
-        sc = config.load(PAPER)
-        sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+        sc = config.with_ticks(config.load(PAPER), ticks)
         out = tmp_path_factory.mktemp("ref")
         run_reference(sc, out, progress=False, ticks=ticks)
         _REF[ticks] = (out, report.report(out, figs=False))

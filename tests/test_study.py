@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-from harness import study  # noqa: E402
+from harness import study
 
 TICKS = 1200
 

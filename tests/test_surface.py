@@ -11,8 +11,7 @@ import math
 import numpy as np
 import pytest
 
-
-from common.surface import SURFACES, Circle, Ellipse, Plane, make_surface  # noqa: E402
+from common.surface import SURFACES, Circle, Ellipse, Plane, make_surface
 
 
 # --------------------------------------------------------------------------- helpers

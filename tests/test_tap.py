@@ -26,8 +26,8 @@ import uuid
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 WIRE = ROOT / "docs" / "wire.md"
 TELEOP = [sys.executable, "-m", "harness.cli"]
 TICKS = 1500

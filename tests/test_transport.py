@@ -16,10 +16,9 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from common import transport as tp  # noqa: E402
-from common.transport import Bus, default_endpoint, zenoh_config  # noqa: E402
+from common import transport as tp
+from common.transport import Bus, default_endpoint, zenoh_config
+from conftest import ROOT
 
 
 def _run_id(tag: str) -> str:

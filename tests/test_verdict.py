@@ -17,11 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness import verdict
 from common.record import read_table, to_arrays
-
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "scenarios" / "paper.toml"
+from harness import verdict
+from conftest import PAPER, ROOT
 
 
 # ----------------------------------------------------------------------- pure functions

@@ -1,11 +1,9 @@
 """The rerun recording of a run holds every signal group, the forces together, the
 gradient and the 2D scene, on the run's recording id."""
-from pathlib import Path
 
 from common import config, viz
 from harness import sim
-
-PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+from conftest import PAPER
 
 
 def test_reference_recording_has_signals_and_scene(tmp_path):
