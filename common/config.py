@@ -324,7 +324,7 @@ class Safety(_S, kw_only=True):
     on the link (its age in ticks); 0 disables a watchdog."""
 
     plant_command_timeout_ticks: Ticks = 20        # libfranka stops after 20 missed commands
-    plant_brake_damping_nms: NonNeg = 5.0           # safe state: tau = -B qd, until re-armed
+    plant_brake_damping_nms: NonNeg = 5.0           # safe state: tau = -B qd, for the rest of the run
     slave_master_timeout_ticks: Ticks = 100        # hold the pose, ramp lambda_sd to zero
     slave_force_ramp_s: Pos = 0.5
     slave_state_timeout_ticks: Ticks = 10          # no joint state: stop commanding
