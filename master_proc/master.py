@@ -32,9 +32,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from common.linalg import Vec, solve
+from common.linalg import Vec
 from common.trajectory import DesiredForce, make_path
-from slave_proc.controller import MasterCommand, SlaveFeedback
+from common.schema import MasterCommand, SlaveFeedback
 
 
 class MasterState(NamedTuple):
@@ -65,16 +65,6 @@ def virtual_surface(jhat: Vec, jhat_dot: Vec, x_sd: Vec, xd_sd: Vec, xdd_sd: Vec
     phid = jhat[0] * dv[0] + jhat[1] * dv[1] + jhat_dot[0] * dx[0] + jhat_dot[1] * dx[1]
     phidd = jhat[0] * da[0] + jhat[1] * da[1] + 2.0 * (jhat_dot[0] * dv[0] + jhat_dot[1] * dv[1])
     return phi, phid, phidd
-
-
-def master_torque(terms, qdd_m: Vec, jv: Vec, k_Fv: float, k_Fiv: float, dlam_vs: float,
-                  dF_vs: float) -> Vec:
-    """(31): tau_m = H qdd_m + C qd_m + D qd_m + g - Jhat_v^T (k_Fv dlam_vs + k_Fiv dF_vs),
-    ``terms`` = arm.terms(q_m, qd_m).  Used by physical master models; the ideal master
-    never evaluates it because (31) cancels the device dynamics exactly."""
-    Hq = tuple(sum(h * a for h, a in zip(row, qdd_m)) for row in terms.H)
-    s = k_Fv * dlam_vs + k_Fiv * dF_vs
-    return tuple(a + b - j * s for a, b, j in zip(Hq, terms.N, jv))
 
 
 def human_intent(arm, path, force, elbow: int, t: float):

@@ -25,11 +25,10 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from common import security  # noqa: E402
-from common.rtclock import monotonic_ns, sleep_until_ns  # noqa: E402
-from common.transport import Bus, free_tcp_port, mesh_endpoints, redact  # noqa: E402
+from common import security
+from common.rtclock import monotonic_ns, sleep_until_ns
+from common.transport import Bus, free_tcp_port, mesh_endpoints, redact
+from conftest import ROOT
 
 N = 40                     # messages per sender
 WAIT_S = 10.0              # hang guard for positive waits (never asserted on)
@@ -453,7 +452,8 @@ def test_tls_security_refuses_plain_endpoints(short_tmp):
 _DRIVER = r"""
 import sys
 sys.path.insert(0, {root!r})
-from common import procmain, security, transport
+import importlib
+from common import security, transport
 _mesh = transport.Bus.mesh.__func__
 
 def mesh(cls, run_id, me, names, run_dir_or_tmp=None, **kw):
@@ -465,12 +465,12 @@ def mesh(cls, run_id, me, names, run_dir_or_tmp=None, **kw):
     return bus
 
 transport.Bus.mesh = classmethod(mesh)
-sys.exit(procmain.main({name!r}, {argv!r}))
+sys.exit(importlib.import_module({name!r} + "_proc.__main__").run({argv!r}))
 """
 
 
 def test_secure_three_process_run_completes(short_tmp):
-    """The three real processes (common.procmain) under usrpwd + ACL, wired the way the
+    """The three real processes (their ``__main__``, common.procmain) under usrpwd + ACL, wired the way the
     final --secure flag would be (Bus.mesh gets mesh_kwargs): a short lock-step run ends
     normally, so the policy lets the handshake, liveliness and every stream through."""
     run, out = _run_id("p"), short_tmp / "run"

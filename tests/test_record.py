@@ -1,5 +1,5 @@
 """Tests of common.record (Arrow IPC stream records) and of the partial-run handling of
-common.report.
+harness.report.
 
 Truncated files are made by cutting a finished record at byte offsets measured while it was
 written (the file size after each flushed batch), so a cut "in the middle of the last batch"
@@ -9,19 +9,16 @@ from __future__ import annotations
 
 import json
 import os
-import pathlib
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-from common import config, report, sim  # noqa: E402
-from common.record import Recorder, merge_on_tick, read_table, to_arrays  # noqa: E402
-
-PAPER = _ROOT / "scenarios" / "paper.toml"
+from common import config
+from common.record import Recorder, merge_on_tick, read_table, to_arrays
+from harness import report, sim
+from conftest import PAPER
 
 
 def rows(n: int, start: int = 0):

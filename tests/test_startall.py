@@ -19,15 +19,14 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from common import config
+from common.nodes import NAMES
+from common.record import read_table, to_arrays
+from common.transport import mesh_endpoints
+from harness import report
+from harness.sim import run_reference
+from conftest import PAPER, ROOT
 
-from common import config, report  # noqa: E402
-from common.nodes import NAMES  # noqa: E402
-from common.record import read_table, to_arrays  # noqa: E402
-from common.sim import run_reference  # noqa: E402
-from common.transport import mesh_endpoints  # noqa: E402
-
-PAPER = ROOT / "scenarios" / "paper.toml"
 TICKS = 800
 LONG = 100_000          # a run far longer than the test: it is stopped mid-run
 TIMEOUT_S = 120         # generous: only there so that a broken run cannot hang the suite
@@ -95,7 +94,7 @@ class Start:
         self.stderr_f = open(out / "start.stderr", "wb")
         self.seen: set[int] = set()
         self.extra: list[subprocess.Popen] = []
-        cmd = [sys.executable, "-m", "common.cli", "start", "--mode", "lockstep", "--run-id", run_id,
+        cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--run-id", run_id,
                "--out", str(out), "--no-figures", *args]
         # a shell's background job (e.g. CI) may hand us SIGINT ignored, and an ignored
         # signal stays ignored across exec: reset it so that the SIGINT test means something
@@ -205,9 +204,7 @@ _REF: dict = {}
 
 def _reference(tmp_path_factory, ticks=TICKS):
     if ticks not in _REF:
-        import msgspec
-        sc = config.load(PAPER)
-        sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+        sc = config.with_ticks(config.load(PAPER), ticks)
         out = tmp_path_factory.mktemp("ref")
         run_reference(sc, out, progress=False, ticks=ticks)
         _REF[ticks] = (out, report.report(out, figs=False))
@@ -215,7 +212,7 @@ def _reference(tmp_path_factory, ticks=TICKS):
 
 
 def _compare(a, b):
-    return subprocess.run([sys.executable, "-m", "common.cli", "compare", str(a), str(b), "--atol", "0"],
+    return subprocess.run([sys.executable, "-m", "harness.cli", "compare", str(a), str(b), "--atol", "0"],
                           cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT_S)
 
 
@@ -355,7 +352,7 @@ def test_survivors_that_stopped_ticking_get_the_wrapup_bound_not_the_grace_bound
     """A survivor whose loop is over (its ``stopped`` control message) but whose wrap-up
     (records, summary) is still running is not stopped at the end of the grace wait; one
     that never said so is.  Time is the test's: ``time.monotonic`` is replaced."""
-    from common import startall
+    from harness import startall
     now = [1000.0]
     monkeypatch.setattr(startall.time, "monotonic", lambda: now[0])
     procs = {"slave": _Proc(-9), "plant": _Proc(), "master": _Proc()}
@@ -378,7 +375,7 @@ def test_run_summary_survives_a_record_part_that_is_not_written_yet(tmp_path, ca
     """A run stopped before a record writer wrote its stream header (SIGTERM at start-up):
     run.json is still written, no merged record is made, and the reason is printed - no
     traceback (seen in the netns SIGTERM test on a loaded machine)."""
-    from common import startall
+    from harness import startall
     monkeypatch.setattr(startall.time, "sleep", lambda s: None)
     clock = iter(range(0, 10_000))
     monkeypatch.setattr(startall.time, "monotonic", lambda: float(next(clock)))

@@ -26,10 +26,10 @@ import uuid
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 WIRE = ROOT / "docs" / "wire.md"
-TELEOP = [sys.executable, "-m", "common.cli"]
+TELEOP = [sys.executable, "-m", "harness.cli"]
 TICKS = 1500
 
 # what docs/wire.md states about the header (asserted against the page below)

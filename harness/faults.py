@@ -17,31 +17,34 @@ import signal
 import struct
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import msgspec
 import numpy as np
 
-from . import config, schema, sim
-from .cli import DEFAULT_SCENARIO
+from common import config, schema
+from common.nodes import NAMES
+from common.record import read_table, to_arrays
+from common.rtclock import monotonic_ns
+
+from . import sim
 from .compare import diff_runs
-from .nodes import NAMES
-from .record import read_table, to_arrays
-from .rtclock import monotonic_ns
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _spawn(sc_path, run_id, out, mode, ticks):
+    """The three processes as ``teleop start`` starts them (``startall._cmd``)."""
+    from .startall import _cmd
+    args = SimpleNamespace(scenario=sc_path, mode=mode, transport="unixsock", ticks=ticks,
+                           viewer=False, sched_fifo=0)
     procs = {}
     for n in NAMES:
         log = open(Path(out) / f"{n}.log", "w")
-        procs[n] = subprocess.Popen(
-            [sys.executable, "-m", f"{n}_proc", "--scenario", str(sc_path), "--run-id", run_id,
-             "--out", str(out), "--mode", mode, "--ticks", str(ticks), "--peer-timeout", "20",
-             "--join-timeout", "60"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        procs[n] = subprocess.Popen(_cmd(n, args, run_id, out, 20, 60), stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
     return procs
 
 
@@ -177,7 +180,7 @@ def _group_members(pgid: int) -> list[int]:
 def _remove_run_sockets(run_id: str, victim: str):
     """The killed process's unix socket (start removes the run's sockets itself; this is for
     whatever it left)."""
-    from . import transport
+    from common import transport
     try:
         if hasattr(transport, "remove_socket_dir"):
             transport.remove_socket_dir(run_id)
@@ -194,13 +197,13 @@ def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 3000
     runs): the survivors must notice, tick on to their safe states (each one's flag set at
     the end of its own record), exit by themselves with an error naming the victim, and
     leave readable records."""
-    from .procutil import stop_groups
+    from common.procutil import stop_groups
     run_id = f"f{victim[0]}{mode[0]}{os.getpid() % 10000}"
     out = (workdir / f"kill-{victim}-{mode}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     survivors = [n for n in NAMES if n != victim]
     row = {"fault": f"kill -9 {victim} ({mode})"}
-    cmd = [sys.executable, "-m", "common.cli", "start", "--mode", mode, "--scenario", str(Path(sc_path).resolve()),
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", mode, "--scenario", str(Path(sc_path).resolve()),
            "--run-id", run_id, "--out", str(out), "--ticks", str(ticks), "--peer-timeout", "20",
            "--join-timeout", "60", "--no-figures"]
     log = open(out / "start.log", "w")
@@ -305,7 +308,7 @@ def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
 def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
     """A faulty publisher sends every kind of bad joint_state message to the slave during a
     lock-step run; the run must equal the reference run without them."""
-    from .transport import Bus, mesh_endpoints
+    from common.transport import Bus, mesh_endpoints
     run_id = f"fb{os.getpid() % 10000}"
     out = workdir / "bad-input"
     out.mkdir(parents=True, exist_ok=True)
@@ -330,7 +333,7 @@ def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
     meta = json.loads((out / "meta_slave.json").read_text())
     rej = meta["timing"]["inputs"]["joint_state"]["rejected"]
     sc = config.load(sc_path)
-    sc = config.replace(sc, run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+    sc = config.with_ticks(sc, ticks)
     ref = workdir / "bad-input-ref"
     sim.run_reference(sc, ref, progress=False)
     from .startall import write_run_summary
@@ -353,8 +356,7 @@ def watchdog_fault(sc, link: str, column: str, timeout_attr: str, workdir: Path,
     run, deterministic): the watchdog must switch at the exact tick."""
     ch = msgspec.convert({"loss": {"kind": "window", "from_tick": start, "to_tick": start + length}},
                          type=config.Channel)
-    sc2 = config.replace(sc, channel=msgspec.structs.replace(sc.channel, **{link: ch}),
-                         run=msgspec.structs.replace(sc.run, duration_s=ticks * sc.run.period_s))
+    sc2 = config.with_ticks(config.replace(sc, channel=msgspec.structs.replace(sc.channel, **{link: ch})), ticks)
     out = workdir / f"watchdog-{link}"
     sim.run_reference(sc2, out, progress=False)
     t, complete = read_table(out / "record.arrows")

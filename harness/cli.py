@@ -6,22 +6,10 @@ Exit status of sim, start and report: the run's verdict (0 ok; docs/realtime.md)
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
-
-
-def positive_int(text: str) -> int:
-    """argparse type of ``--ticks``: an integer >= 1 (argparse names the option)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer (>= 1), got {text!r}")
-    return v
+from common.config import DEFAULT_SCENARIO, positive_int
 
 
 def _atol(text: str) -> float:
@@ -41,7 +29,7 @@ def _window(text: str):
 
 
 def _scenario(path):
-    from . import config
+    from common import config
     return config.load(path)
 
 
@@ -52,7 +40,7 @@ def cmd_sim(args) -> int:
     info = sim.run_reference(sc, out, progress=not args.quiet, ticks=args.ticks, joint_io=args.joint_io)
     m = report.report(out, figs=not args.no_figures)
     if not args.no_figures:
-        from .viz import export_reference
+        from common.viz import export_reference
         export_reference(out, out.name, sc)
     print(f"run directory: {out}")
     for name, fault in info.get("faults", {}).items():
@@ -64,24 +52,8 @@ def cmd_sim(args) -> int:
 
 
 def _print_metrics(m):
-    from .verdict import banner
-    lines = banner(m) if "verdict" in m else []
-    for line in lines:
-        print(line)
-    keys = ["pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
-            "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
-            "constraint_violation_max_mm", "contact_force_min_n", "contact_lost_ticks"]
-    for k in keys:
-        v = m.get(k)
-        print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
-    print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
-                                             for k, v in m["grad_angle_err_deg"].items()})
-    if m.get("metrics_note"):
-        print(f"  NOTE: {m['metrics_note']}")
-    if m.get("partial"):
-        print(f"  PARTIAL RUN: {m.get('partial_reason')}")
-    if lines and m["verdict"] != "ok":
-        print(f"VERDICT: {m['verdict']} (see above; exit status {m['exit_status']})")
+    from .report import print_metrics     # lazily: report brings matplotlib
+    print_metrics(m)
 
 
 def cmd_report(args) -> int:
@@ -195,11 +167,11 @@ def main(argv=None) -> int:
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true", help="metrics only, no PNG figures")
-    st.set_defaults(fn=lambda a: __import__("common.startall", fromlist=["main"]).main(a))
+    st.set_defaults(fn=lambda a: __import__("harness.startall", fromlist=["main"]).main(a))
     f = sub.add_parser("faults", help="inject faults (killed processes, bad messages, lost links) and report")
     f.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     f.add_argument("--out", help="output directory (default runs/faults-<time>)")
-    f.set_defaults(fn=lambda a: __import__("common.faults", fromlist=["main"]).main(a))
+    f.set_defaults(fn=lambda a: __import__("harness.faults", fromlist=["main"]).main(a))
     nn = sub.add_parser("netns", help="run across two network namespaces joined by a veth pair (root)")
     from .netns import add_arguments, dispatch
     add_arguments(nn)
@@ -208,7 +180,7 @@ def main(argv=None) -> int:
     sd.add_argument("what", choices=["delay"])
     from .study import add_arguments as study_args
     study_args(sd)
-    sd.set_defaults(fn=lambda a: __import__("common.study", fromlist=["main"]).main(a))
+    sd.set_defaults(fn=lambda a: __import__("harness.study", fromlist=["main"]).main(a))
     b = sub.add_parser("bench", help="latency/jitter harness (floors + emulator); "
                        "`bench compute`: per-component cost per tick")
     b.add_argument("what", nargs="?", choices=["compute"], default=None)
@@ -224,18 +196,18 @@ def main(argv=None) -> int:
                         "130 interrupted")
     from .soak import add_arguments as soak_args
     soak_args(sk)
-    sk.set_defaults(fn=lambda a: __import__("common.soak", fromlist=["main"]).main(a))
+    sk.set_defaults(fn=lambda a: __import__("harness.soak", fromlist=["main"]).main(a))
     tp = sub.add_parser("tap", help="print a live run's messages decoded, or their rates/latencies "
                         "(like ros2 topic echo/hz; docs/wire.md)")
     from .tap import add_arguments as tap_args
     tap_args(tp)
-    tp.set_defaults(fn=lambda a: __import__("common.tap", fromlist=["main"]).main(a))
+    tp.set_defaults(fn=lambda a: __import__("harness.tap", fromlist=["main"]).main(a))
     args, extra = p.parse_known_args(argv)
     if extra and args.cmd == "tap" and not any(e.startswith("-") for e in extra):
         args.keys += extra           # `teleop tap RUN --count 5 KEY`: keys after options
     elif extra:
         p.error(f"unrecognized arguments: {' '.join(extra)}")
-    from .config import ScenarioError
+    from common.config import ScenarioError
     try:
         return args.fn(args)
     except (ScenarioError, FileNotFoundError, ValueError) as e:

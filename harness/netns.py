@@ -1,7 +1,7 @@
 """The real-network run: master in one network namespace, plant + slave in another, joined
 by a veth pair, Zenoh over TCP across it (``scripts/netns_run.sh``, docs/netns.md).
 
-    python -m common.netns [--scenario FILE] [--run-id ID] [--out DIR]
+    python -m harness.netns [--scenario FILE] [--run-id ID] [--out DIR]
         [--mode lockstep|realtime] [--ticks N] [--rate 10mbit [--burst 32kbit] [--tbf-latency 50ms]]
         [--netem 'delay 10ms 2ms loss 1%'] [--subnet 10.200.0.0/30] [--timeout S] ...
 
@@ -46,9 +46,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
+
+from common.nodes import NAMES
 
 ROOT = Path(__file__).resolve().parent.parent
-NAMES = ("plant", "slave", "master")          # == common.nodes.NAMES (not imported: keep this light)
 SIDE = {"master": "m", "plant": "s", "slave": "s"}
 #: the links that cross the veth pair (the others stay inside the slave-side namespace)
 CROSSING = {"master_command": "master -> slave", "slave_feedback": "slave -> master"}
@@ -211,7 +213,7 @@ class VethPair:
         existing = list_netns() & {self.ns_m, self.ns_s}
         if existing:
             raise NetnsError(f"namespace(s) {', '.join(sorted(existing))} already exist: another run "
-                             f"with run id {self.run_id!r}? (`python -m common.netns --cleanup "
+                             f"with run id {self.run_id!r}? (`python -m harness.netns --cleanup "
                              f"{self.run_id}` removes leftovers)")
         try:
             for ns in (self.ns_m, self.ns_s):
@@ -352,20 +354,18 @@ def cleanup(run_id: str) -> list[str]:
 # --------------------------------------------------------------------------- the run
 
 def process_cmd(name: str, args, run_id: str, out: Path, eps: dict[str, str]) -> list[str]:
-    c = [sys.executable, "-m", f"{name}_proc", "--scenario", str(args.scenario), "--run-id", run_id,
-         "--out", str(out), "--mode", args.mode, "--transport", "tcp", "--allow-remote",
-         "--peer-timeout", str(args.peer_timeout), "--join-timeout", str(args.join_timeout)]
+    """``teleop start``'s command line of process ``name`` (``startall._cmd``) over TCP on the
+    veth pair: ``--allow-remote`` and every process's ``--endpoint``."""
+    from .startall import _cmd
+    a = SimpleNamespace(**{**vars(args), "transport": "tcp", "viewer": False})
+    c = _cmd(name, a, run_id, out, args.peer_timeout, args.join_timeout) + ["--allow-remote"]
     for n in NAMES:
         c += ["--endpoint", f"{n}={eps[n]}"]
-    if args.ticks:
-        c += ["--ticks", str(args.ticks)]
-    if args.sched_fifo:
-        c += ["--sched-fifo", str(args.sched_fifo)]
     return c
 
 
 def _stop(procs: dict[str, subprocess.Popen], grace_s: float = 5.0) -> None:
-    from .procutil import stop_groups
+    from common.procutil import stop_groups
     stop_groups(procs.values(), grace_s=grace_s)
 
 
@@ -390,7 +390,7 @@ def run(args) -> int:
     if why:
         log(f"netns: cannot run: {why}")
         return 2
-    from . import config
+    from common import config
     try:
         config.load(args.scenario)
     except config.ScenarioError as e:
@@ -502,7 +502,7 @@ def run(args) -> int:
             try:
                 from . import report
                 m = report.report(out, figs=not args.no_figures)
-                from .cli import _print_metrics
+                from .report import print_metrics as _print_metrics
                 _print_metrics(m)
             except Exception as e:
                 log(f"netns: no report: {e}")
@@ -516,7 +516,7 @@ def _raise_interrupt(*_):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .cli import DEFAULT_SCENARIO
+    from common.config import DEFAULT_SCENARIO
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--run-id", help="run id (also names the namespaces tl-<id>-m / tl-<id>-s)")
     p.add_argument("--out", help="run directory (default runs/<run-id>)")
