@@ -1347,8 +1347,12 @@ def print_summary(bench: dict, stream=None):
 # =========================================================================== main
 
 
-def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> tuple[dict, int]:
-    """Measure everything, write the outputs into ``out``; returns (bench dict, exit code)."""
+def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None,
+              soak_section=None) -> tuple[dict, int]:
+    """Measure everything, write the outputs into ``out``; returns (bench dict, exit code).
+    ``soak_section``: the provider of the soak section (:mod:`harness.soak`, passed in by the
+    CLI so that this module does not import the one that builds on it): its
+    ``bench_section(cfg, children, progress, out)`` and ``bench_markdown(section)``."""
     progress = progress or Progress()
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -1372,8 +1376,8 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
             if cfg.run_emulator:
                 em, e2 = measure_emulator(cfg, children, progress, out)
                 errors += e2
-            if cfg.run_emulator and cfg.soak_runs:
-                soak_sec, e3 = measure_soak(cfg, children, progress, out)
+            if cfg.run_emulator and cfg.soak_runs and soak_section is not None:
+                soak_sec, e3 = measure_soak(cfg, children, progress, out, soak_section)
                 errors += e3
     finally:
         children.stop_all()
@@ -1418,15 +1422,14 @@ def run_bench(cfg: BenchConfig, out: Path, progress: Progress | None = None) -> 
         notes.append(f"floors_raw.npz not written: {e}")
     machine["run"]["runtime_s"] = progress.elapsed()
     (out / "bench.json").write_text(json.dumps(bench, indent=1, default=_json_default))
-    from .soak import bench_markdown
-    (out / "bench.md").write_text(render_markdown(bench, images) + bench_markdown(bench.get("soak")))
+    (out / "bench.md").write_text(render_markdown(bench, images) + (
+        soak_section.bench_markdown(bench.get("soak")) if soak_section is not None else ""))
     return bench, (1 if errors else 0)
 
 
-def measure_soak(cfg: BenchConfig, children: Children, progress: Progress, out: Path):
-    """The soak section (:mod:`harness.soak`, into ``out/soak``); returns (section, errors).
-    Runs that are not ``ok`` are results, not harness errors."""
-    from . import soak
+def measure_soak(cfg: BenchConfig, children: Children, progress: Progress, out: Path, soak):
+    """The soak section (``soak``: :mod:`harness.soak`, into ``out/soak``); returns (section,
+    errors).  Runs that are not ``ok`` are results, not harness errors."""
     try:
         return soak.bench_section(cfg, children, progress, out / "soak"), []
     except KeyboardInterrupt:
@@ -1448,9 +1451,10 @@ def _json_default(o):
     return str(o)
 
 
-def main(args) -> int:
+def main(args, soak_section=None) -> int:
     """``teleop bench [--quick] [--out DIR]``: ``args`` has ``quick`` (bool), ``out`` (str or
-    None) and ``scenario`` (path; default scenarios/paper.toml)."""
+    None) and ``scenario`` (path; default scenarios/paper.toml); ``soak_section``: see
+    :func:`run_bench` (the CLI passes :mod:`harness.soak`)."""
     quick = bool(getattr(args, "quick", False))
     cfg = BenchConfig.for_mode(quick, getattr(args, "scenario", None))
     out = Path(getattr(args, "out", None) or f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -1461,17 +1465,17 @@ def main(args) -> int:
             raise KeyboardInterrupt
         old_term = signal.signal(signal.SIGTERM, _term)   # SIGTERM cleans up like Ctrl-C
     try:
-        return _main(cfg, out, quick, progress)
+        return _main(cfg, out, quick, progress, soak_section)
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
 
 
-def _main(cfg: BenchConfig, out: Path, quick: bool, progress: Progress) -> int:
+def _main(cfg: BenchConfig, out: Path, quick: bool, progress: Progress, soak_section=None) -> int:
     progress.say(f"teleop bench{' --quick' if quick else ''} -> {out}  "
                  f"({os.cpu_count()} CPUs, scenario {Path(cfg.scenario).name})")
     try:
-        bench, rc = run_bench(cfg, out, progress)
+        bench, rc = run_bench(cfg, out, progress, soak_section)
     except KeyboardInterrupt:
         print("\nbench: interrupted; child processes stopped", file=sys.stderr)
         return 130

@@ -73,8 +73,9 @@ def cmd_bench(args) -> int:
     if args.what == "compute":
         from .bench_compute import main as bench_main
         return bench_main(args)
+    from . import soak
     from .bench import main as bench_main
-    return bench_main(args)
+    return bench_main(args, soak_section=soak)
 
 
 def entry() -> int:

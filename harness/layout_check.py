@@ -3,7 +3,7 @@
 * ``common`` is the library: it imports no process package and not the harness;
 * a process package (``plant_proc``, ``slave_proc``, ``master_proc``) imports ``common``
   only: not the harness, not another process package;
-* no import circle between the top-level packages.
+* no import circle between the top-level packages, nor between modules.
 
 Every import counts: at module level or inside a function, relative ones resolved, and
 ``__import__`` / ``importlib.import_module`` of a literal name.  Exit status 0 when the tree
@@ -76,6 +76,77 @@ def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+def module_graph(root: Path = ROOT) -> dict[str, set[str]]:
+    """Module -> the project's modules it imports (``from pkg import mod`` counts as an
+    import of ``pkg.mod`` when that is a module; a package's ``__init__`` is the package)."""
+    mods: dict[str, Path] = {}
+    for pkg in PACKAGES:
+        for f in sorted((root / pkg).rglob("*.py")):
+            parts = f.relative_to(root).with_suffix("").parts
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    edges: dict[str, set[str]] = {m: set() for m in mods}
+    for m, f in mods.items():
+        pkg, _, module = m.partition(".")
+        tree = ast.parse(f.read_text(), str(f))
+        for node in ast.walk(tree):
+            names: list[str] = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    here = m.split(".") if f.name == "__init__.py" else m.split(".")[:-1]
+                    base_parts = here[:len(here) - (node.level - 1)]
+                    base = ".".join(base_parts + ([node.module] if node.module else []))
+                else:
+                    base = node.module or ""
+                names = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
+            for n in names:
+                while n and n not in mods:           # a name inside a module: the module
+                    n = n.rpartition(".")[0]
+                if n and n != m:
+                    edges[m].add(n)
+    return edges
+
+
+def module_circles(root: Path = ROOT) -> list[list[str]]:
+    """The groups of modules that import each other in a circle (strongly connected
+    components of more than one module, Tarjan's algorithm), each sorted."""
+    edges = module_graph(root)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+    counter = [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in sorted(edges[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
 def violations(root: Path = ROOT) -> list[str]:
     """One line per broken rule; empty when the layout holds."""
     bad = []
@@ -88,6 +159,8 @@ def violations(root: Path = ROOT) -> list[str]:
             bad.append(f"{path}:{line}: process package {pkg} imports {top} (only common is allowed)")
     for c in _cycles(edges):
         bad.append("import circle between packages: " + " -> ".join(c + [c[0]]))
+    for c in module_circles(root):
+        bad.append("import circle between modules: " + " <-> ".join(c))
     return bad
 
 
@@ -97,7 +170,7 @@ def main(argv=None) -> int:
     for line in bad:
         print(line)
     if not bad:
-        print(f"layout ok: {', '.join(PACKAGES)} (library -> process packages -> harness, no circles)")
+        print(f"layout ok: {', '.join(PACKAGES)} (library -> process packages -> harness, no circles between packages or modules)")
     return 1 if bad else 0
 
 

@@ -47,3 +47,15 @@ def test_a_circle_between_packages_is_found(tree):
     (tree / "common" / "x.py").write_text("from ..harness import x\n")   # relative, resolved
     assert any("circle" in b and "common -> harness -> common" in b
                for b in layout_check.violations(tree))
+
+
+def test_a_circle_between_modules_is_found(tree):
+    """Module level too: the bench imported the soak that builds on it (a lazy import inside
+    a function counts), which made harness.bench <-> harness.soak a circle until the CLI
+    passed the soak section in."""
+    assert not layout_check.module_circles(tree)
+    f = tree / "harness" / "bench.py"
+    f.write_text(f.read_text() + "\n\ndef _added():\n    from . import soak\n")
+    assert layout_check.module_circles(tree) == [["harness.bench", "harness.soak"]]
+    assert any("import circle between modules: harness.bench <-> harness.soak" in b
+               for b in layout_check.violations(tree))
