@@ -146,3 +146,14 @@ def merge_on_tick(tables: list[pa.Table]) -> pa.Table:
         t = t.drop_columns([c for c in ("t_s",) if c in t.column_names])
         base = base.join(t, keys="tick", join_type="inner")
     return base.sort_by("tick")
+
+
+def write_merged(path: str | Path, tables: list[pa.Table], chunk_rows: int, metadata: dict | None = None):
+    """:func:`merge_on_tick` of ``tables`` written as one Arrow IPC stream (``record.arrows``),
+    in batches of ``chunk_rows``; ``metadata`` replaces the schema's when given."""
+    merged = merge_on_tick(tables)
+    if metadata is not None:
+        merged = merged.replace_schema_metadata(metadata)
+    with pa.OSFile(str(path), "wb") as f, ipc.new_stream(f, merged.schema) as w:
+        w.write_table(merged, max_chunksize=chunk_rows)
+    return merged

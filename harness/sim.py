@@ -17,12 +17,11 @@ import json
 import time
 from pathlib import Path
 
-import pyarrow as pa
 
 from common import config
 from common.channel import ChannelModel, LinkReceiver
 from common.nodes import LINKS
-from common.record import Recorder, merge_on_tick, read_table
+from common.record import Recorder, read_table, write_merged
 from master_proc.node import MasterNode
 from plant_proc.node import PlantNode
 from slave_proc.node import SlaveNode
@@ -155,10 +154,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
         bar.update(n_ticks - bar.n)
         bar.close()
     tabs = [read_table(out / f"record_{n.name}.arrows")[0] for n in nodes]
-    merged = merge_on_tick(tabs)
-    merged = merged.replace_schema_metadata({"mode": "reference", "run": sc.run.name})
-    with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:
-        w.write_table(merged, max_chunksize=sc.run.flush_ticks)
+    write_merged(out / "record.arrows", tabs, sc.run.flush_ticks, {"mode": "reference", "run": sc.run.name})
     for n in nodes:
         (out / f"record_{n.name}.arrows").unlink()
     info = {"mode": "reference", "ticks": n_ticks, "wall_time_s": wall,

@@ -344,8 +344,7 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
             print(f"start: could not merge the rerun files: {e}", file=sys.stderr)
     parts = [out / f"record_{p}.arrows" for p in NAMES if (out / f"record_{p}.arrows").exists()]
     if len(parts) == len(NAMES):
-        import pyarrow as pa
-        from common.record import merge_on_tick, read_table
+        from common.record import read_table, write_merged
         tabs = []
         for p in parts:
             # a record writer (common.ring) finishes after its producer: give it a moment
@@ -359,6 +358,4 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
                         print(f"start: no merged record: {e}", file=sys.stderr)
                         return
                     time.sleep(0.1)
-        merged = merge_on_tick(tabs)
-        with pa.OSFile(str(out / "record.arrows"), "wb") as f, pa.ipc.new_stream(f, merged.schema) as w:
-            w.write_table(merged, max_chunksize=100)
+        write_merged(out / "record.arrows", tabs, 100)
