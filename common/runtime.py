@@ -263,7 +263,8 @@ class ProcessRunner:
         self.phase = (0.5 if node.name == "slave" else 0.0) if phase is None else phase
         self.sched = sched or {}
         # links carried by another transport than Zenoh (e.g. CAN for the joint I/O): any
-        # object with Bus's publisher(name, congestion=...) / subscriber(name, mode=, depth=)
+        # transport.LinkBus (publisher(name, congestion=...), subscriber(name, mode=, depth=)
+        # whose subscriptions can recv, drain, wake and close)
         self.link_buses = link_buses or {}
         self.viewer = viewer
         if host_stall not in ("pause", "fail"):
@@ -289,7 +290,6 @@ class ProcessRunner:
     def _setup(self):
         bus, n = self.bus, self.node
         self.inputs = {}
-        self._wake_pubs = []
         L = self.sc.links
         # stamps further ahead than this are rejected ("future"); a host stall of part of the
         # machine lets the other side run ahead by up to the longest pause
@@ -299,13 +299,10 @@ class ProcessRunner:
             key, mt, attr = LINKS[spec.link]
             sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
             model = ChannelModel(getattr(self.sc.channel, attr), spec.link, self.sc.run.period_s)
-            wake = getattr(sub, "wake", None)
-            if spec.link not in self.link_buses:
-                zp = bus.session.declare_publisher(bus.key(key), allowed_destination=__import__(
-                    "zenoh").Locality.SESSION_LOCAL)
-                wake = zp.put
-                self._wake_pubs.append(zp)
-            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead, wake)
+            # every link bus's subscription can wake its own blocked recv (the watchdog's
+            # wake-up: Zenoh's session-local put, CAN's flag)
+            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead,
+                                            sub.wake)
         self.pubs = {}
         for link in n.outputs:
             key, mt, _ = LINKS[link]
@@ -313,14 +310,10 @@ class ProcessRunner:
                                schema.Codec(mt, self.run_id))
         self.ctl_sub = bus.subscriber("ctl/events", mode="fifo", depth=256)
         self.ctl_pub = bus.publisher("ctl/events", congestion="block")
-        ses = bus.session
-        self._token = ses.liveliness().declare_token(bus.key(f"alive/{n.name}"))
-        self._alive_sub = ses.liveliness().declare_subscriber(f"{bus.prefix}/alive/*", self._on_alive,
-                                                              history=True)
+        self._alive = bus.liveliness(n.name, self._on_alive)
 
-    def _on_alive(self, sample):
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        if sample.kind == __import__("zenoh").SampleKind.DELETE:
+    def _on_alive(self, name: str, alive: bool):
+        if not alive:
             self._dead.add(name)
         else:
             self._seen_alive.add(name)
@@ -763,10 +756,7 @@ class ProcessRunner:
                 pass
             # "alive" means ticking: the peers learn at once that this process stopped, not
             # after its wrap-up (records, summary, rerun export) when the session closes
-            try:
-                self._token.undeclare()
-            except Exception:
-                pass
+            self._alive.drop()
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()
@@ -849,9 +839,5 @@ class ProcessRunner:
                 "scheduling": {**getattr(self, "_sched_desc", describe_scheduling()), **self.sched}, "timing": timing}
 
     def close(self):
-        for h in [self._alive_sub, self._token] + self._wake_pubs:
-            try:
-                h.undeclare()
-            except Exception:
-                pass
+        self._alive.close()
         self.bus.close()

@@ -69,7 +69,7 @@ import socket
 import stat
 import tempfile
 import time
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence, Protocol
 
 import zenoh
 
@@ -796,14 +796,29 @@ class Subscription:
     discard older ones.
     """
 
-    __slots__ = ("key", "mode", "depth", "poll_ns", "_sub", "_try", "_recv", "closed")
+    __slots__ = ("key", "mode", "depth", "poll_ns", "_sub", "_try", "_recv", "closed", "_session", "_waker")
 
-    def __init__(self, key: str, sub: zenoh.Subscriber, mode: str, depth: int, poll_ns: int):
+    def __init__(self, key: str, sub: zenoh.Subscriber, mode: str, depth: int, poll_ns: int,
+                 session: zenoh.Session | None = None):
         self.key, self.mode, self.depth, self.poll_ns = key, mode, depth, poll_ns
         self._sub = sub
         self._try = sub.try_recv
         self._recv = sub.recv
         self.closed = False
+        self._session = session
+        self._waker = None
+
+    def wake(self, payload: bytes = b"") -> None:
+        """Make a thread blocked in :meth:`recv` (or the next call) return ``payload``: a
+        put on the same key that stays inside this session (``Locality.SESSION_LOCAL``:
+        no peer ever sees it).  Safe from another thread.  The CAN subscriptions
+        (common.canio) have the same method."""
+        if self._waker is None:
+            if self._session is None:
+                raise RuntimeError(f"subscription {self.key}: no session to wake it through")
+            self._waker = self._session.declare_publisher(
+                self.key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._waker.put(payload)
 
     def _newest(self, sample):
         tr = self._try
@@ -886,10 +901,65 @@ class Subscription:
         if self.closed:
             return
         self.closed = True
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
+        for h in (self._sub, self._waker):
+            try:
+                if h is not None:
+                    h.undeclare()
+            except Exception:
+                pass
+
+
+class LinkSubscription(Protocol):
+    """What the runtime needs of one input link's receiving end (:class:`Subscription`
+    here, ``common.canio.CanSubscription`` for CAN)."""
+
+    def recv(self, timeout_s: float | None) -> bytes | None: ...
+    def drain(self) -> list[bytes]: ...
+    def wake(self, payload: bytes = b"") -> None: ...
+    def close(self) -> None: ...
+
+
+class LinkBus(Protocol):
+    """What the runtime needs of a transport for its data links: :class:`Bus` (Zenoh) and
+    ``common.canio.CanJointBus`` (the joint I/O as CAN frames) both provide it."""
+
+    def publisher(self, name: str, *, congestion: str = "drop"): ...
+    def subscriber(self, name: str, mode: str = "fifo", depth: int | None = None) -> LinkSubscription: ...
+
+
+class Liveliness:
+    """This process's liveliness token and the watch over its peers' (Zenoh liveliness
+    under ``<prefix>/alive/<name>``): ``on_change(name, alive)`` is called from Zenoh's
+    thread (keep it short) for every peer that appears or goes, also for those alive
+    before (history).  :meth:`drop` withdraws the token at once (the peers learn that this
+    process stopped); :meth:`close` also ends the watch."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, name: str, on_change):
+        _check_chunks("process name", name)
+        self._token = session.liveliness().declare_token(f"{prefix}/alive/{name}")
+
+        def handler(sample):
+            peer = str(sample.key_expr).rsplit("/", 1)[-1]
+            on_change(peer, sample.kind != zenoh.SampleKind.DELETE)
+
+        self._watch = session.liveliness().declare_subscriber(f"{prefix}/alive/*", handler, history=True)
+
+    def drop(self) -> None:
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+            self._token = None
+
+    def close(self) -> None:
+        self.drop()
+        if self._watch is not None:
+            try:
+                self._watch.undeclare()
+            except Exception:
+                pass
+            self._watch = None
 
 
 class Bus:
@@ -1056,9 +1126,15 @@ class Bus:
                    else zenoh.handlers.RingChannel(depth))
         key = self.key(name)
         sub = self._session.declare_subscriber(key, handler)
-        s = Subscription(key, sub, mode, depth, max(1, int(poll_us)) * 1000)
+        s = Subscription(key, sub, mode, depth, max(1, int(poll_us)) * 1000, self._session)
         self._subs.append(s)
         return s
+
+    # -- liveliness -------------------------------------------------------------------
+    def liveliness(self, name: str, on_change) -> Liveliness:
+        """Declare this process alive as ``name`` and watch the run's others
+        (:class:`Liveliness`)."""
+        return Liveliness(self._session, self.prefix, name, on_change)
 
     # -- life cycle -------------------------------------------------------------------
     def close(self) -> None:
