@@ -23,38 +23,46 @@ from . import config, rtclock
 from .config import DEFAULT_SCENARIO, positive_int
 
 
-def parse(name: str, argv=None):
-    p = argparse.ArgumentParser(prog=f"python -m {name}_proc",
-                                description=f"The {name} process of the teleoperation emulator.")
-    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
-    p.add_argument("--run-id", required=True, help="run id shared by the three processes")
-    p.add_argument("--out", help="run directory (default runs/<run-id>)")
-    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock")
-    p.add_argument("--endpoint", action="append", default=[], metavar="NAME=ENDPOINT",
-                   help="listen endpoint of a process (repeat for each); default: derived from the run id")
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The options a process and ``teleop start`` (which passes them on) share, defined once."""
+    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    p.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock",
+                   help="Zenoh link between the processes (tcp: 127.0.0.1)")
     p.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
                    help="Zenoh authentication and access control (docs/security.md): only the "
                         "slave may publish joint torques, only the master master commands, ...")
     p.add_argument("--joint-io", choices=["zenoh", "can", "socketcan", "remote"], default="zenoh",
                    help="transport of the slave<->plant joint I/O: Zenoh, or CAN frames from the DBC "
-                        "(can: SocketCAN vcan0 where it exists, else the python-can-remote stand-in)")
-    p.add_argument("--can-channel", help="socketcan: interface (vcan0); remote: ws://127.0.0.1:PORT/")
-    p.add_argument("--allow-remote", action="store_true",
-                   help="allow non-loopback endpoints (cross-host runs; see README)")
+                        "(docs/can.md; can: SocketCAN vcan0 where it exists, else the "
+                        "python-can-remote stand-in)")
+    p.add_argument("--can-channel", help="socketcan: interface (default vcan0); remote: ws://127.0.0.1:PORT/")
     p.add_argument("--peer-timeout", type=float, default=30.0,
-                   help="lock-step: seconds to wait for a silent peer (0: forever, for debugging)")
+                   help="lock-step: seconds a process waits for a silent peer before the run ends "
+                        "naming it (0: forever; --except implies 0)")
     p.add_argument("--join-timeout", type=float, default=60.0,
-                   help="seconds to wait for the other processes to join (0: forever)")
+                   help="seconds to wait for the processes to join (0: forever)")
     p.add_argument("--rt", choices=["auto", "require", "off"], default="auto",
                    help="real-time policy of --mode realtime (docs/realtime.md; lock-step always runs "
-                        "with the default policy): auto = SCHED_FIFO at the process's "
-                        "priority (plant 52, slave 51, master 50) and mlockall where permitted, "
-                        "else one warning and the default policy; require = fail at start-up "
-                        "instead; off = default policy (default: auto)")
+                        "with the default policy): auto = SCHED_FIFO (plant 52, slave 51, master 50) "
+                        "and mlockall where permitted, else one warning and the default policy; "
+                        "require = fail at start-up instead; off = default policy")
     p.add_argument("--host-stall", choices=["pause", "fail"], default="pause",
-                   help="real time: a stall of the whole host pauses emulated time (pause) or "
-                        "ends the run (fail); default pause (docs/realtime.md)")
+                   help="real time: what a stall of the whole host does (all three processes late "
+                        "together): pause = emulated time pauses for it (an event, the run goes on); "
+                        "fail = the run ends with verdict host_stall (docs/realtime.md)")
+
+
+def parse(name: str, argv=None):
+    p = argparse.ArgumentParser(prog=f"python -m {name}_proc",
+                                description=f"The {name} process of the teleoperation emulator.")
+    p.add_argument("--run-id", required=True, help="run id shared by the three processes")
+    p.add_argument("--out", help="run directory (default runs/<run-id>)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--endpoint", action="append", default=[], metavar="NAME=ENDPOINT",
+                   help="listen endpoint of a process (repeat for each); default: derived from the run id")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow non-loopback endpoints (cross-host runs; see README)")
+    add_run_arguments(p)
     p.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
                    help="SCHED_FIFO at this priority instead of the process's default (implies "
                         "--rt require unless --rt off)")

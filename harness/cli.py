@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from common.config import DEFAULT_SCENARIO, positive_int
+from common.procmain import add_run_arguments
 
 
 def _atol(text: str) -> float:
@@ -129,7 +130,7 @@ def main(argv=None) -> int:
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                         epilog="exit status: the run's verdict: 0 ok, 3 fault, 4 safety_stop, "
                         "5 degraded, 6 host_stall, 130 interrupted; 2 bad scenario or arguments")
-    st.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    add_run_arguments(st)          # the options the processes share (common.procmain)
     st.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime",
                     help="real time (1 kHz deadlines) or lock-step (deterministic, equals the reference)")
     st.add_argument("--out", help="run directory (default runs/<run-id>)")
@@ -137,34 +138,13 @@ def main(argv=None) -> int:
     st.add_argument("--except", dest="except_", action="append", metavar="NAME",
                     help="do not start this process (start it by hand, e.g. in a debugger)")
     st.add_argument("--viewer", action="store_true", help="show the rerun viewer live")
-    st.add_argument("--transport", choices=["unixsock", "tcp"], default="unixsock",
-                    help="Zenoh link between the processes (tcp: 127.0.0.1)")
     st.add_argument("--ticks", type=positive_int, help="shorten the run to this many ticks")
-    st.add_argument("--peer-timeout", type=float, default=30.0,
-                    help="lock-step: seconds a process waits for a silent peer before the run ends "
-                         "naming it (0: forever; --except implies 0)")
-    st.add_argument("--join-timeout", type=float, default=60.0,
-                    help="seconds to wait for the three processes to join (0: forever)")
-    st.add_argument("--rt", choices=["auto", "require", "off"], default="auto",
-                    help="real-time policy of the three processes: auto (default) = SCHED_FIFO "
-                         "(plant 52, slave 51, master 50) and mlockall where permitted, else one "
-                         "warning; require = fail instead; off = default scheduling (docs/realtime.md)")
     st.add_argument("--keep-awake", choices=["auto", "on", "off"], default="off",
                     help="real time: keep every CPU from halting while the run lasts (one SCHED_IDLE "
                          "spinner per CPU, preempted by everything else); default off; auto = on in a "
                          "virtual machine whose idle CPUs halt (docs/realtime.md)")
-    st.add_argument("--host-stall", choices=["pause", "fail"], default="pause",
-                    help="real time: what a stall of the whole host does (all three processes late "
-                         "together): pause = emulated time pauses for it (an event, the run goes "
-                         "on); fail = the run ends with verdict host_stall (default: pause)")
     st.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
                     help="one SCHED_FIFO priority for all three processes instead of the defaults")
-    st.add_argument("--secure", nargs="?", const="usrpwd", choices=["usrpwd", "tls"], default=None,
-                    help="authenticated sessions and access control (docs/security.md)")
-    st.add_argument("--joint-io", choices=["zenoh", "can", "socketcan", "remote"], default="zenoh",
-                    help="slave<->plant joint I/O over CAN (docs/can.md); can = SocketCAN vcan0 "
-                         "where it exists, else the cross-process python-can-remote stand-in")
-    st.add_argument("--can-channel", help="SocketCAN interface (default vcan0)")
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true", help="metrics only, no PNG figures")
