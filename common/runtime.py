@@ -246,6 +246,56 @@ class _Watchdog(threading.Thread):
                 self._wake()
 
 
+def grace_ticks(sc) -> int:
+    """Ticks a process keeps ticking on its last inputs after a fault or a lost peer: 5
+    more than its longest watchdog, so that its watchdogs bring it to its safe state."""
+    sf = sc.safety
+    return 5 + max(sf.plant_command_timeout_ticks, sf.slave_master_timeout_ticks,
+                   sf.slave_state_timeout_ticks, sf.master_feedback_timeout_ticks)
+
+
+class _DegradedMode:
+    """What a process does once its node reports a fault or a peer is gone, tick by tick:
+    it keeps ticking for ``grace`` ticks (restarted when a further peer goes: the survivor
+    of a chain of exits still gets its watchdogs' time), and stops (``RunError``) at the
+    end of the grace or ``SAFE_HOLD_TICKS`` ticks after its node reached its safe state.
+    Events and log lines go through ``runner`` (``_event``, ``log``, ``peer_gone``)."""
+
+    def __init__(self, runner, grace: int):
+        self.r, self.grace = runner, grace
+        self.since = None                 # tick of the fault or of the last peer loss
+        self.dead_at: frozenset = frozenset()
+        self.safe_ticks = 0               # ticks spent in the safe state since then
+
+    def step(self, k: int, dead: frozenset):
+        r, node, grace = self.r, self.r.node, self.grace
+        if node.fault and self.since is None:
+            self.since = k
+            r._event("fault", k, cause=node.fault)
+            r.log(f"{node.name}: {node.fault}; running {grace} more ticks (peers' "
+                  f"watchdogs -> safe state), then stopping")
+        if self.since is not None and node.fault and k - self.since >= grace:
+            raise RunError(node.fault)
+        if dead and (self.since is None or not dead <= self.dead_at):
+            first_loss = self.since is None
+            self.since, self.dead_at = k, dead
+            if first_loss:
+                r.peer_gone = {"peers": sorted(dead), "tick": k, "monotonic_ns": monotonic_ns()}
+            r._event("peer_gone", k, cause=f"peer(s) {', '.join(sorted(dead))} gone "
+                                           f"(Zenoh session closed)")
+            r.log(f"{node.name}: peer(s) {sorted(dead)} gone at tick {k}; "
+                  f"running {grace} more ticks on the last inputs (watchdogs -> safe state)")
+        if self.since is not None and node.in_safe_state():
+            self.safe_ticks += 1
+        if self.since is not None and (k - self.since >= grace or self.safe_ticks > SAFE_HOLD_TICKS):
+            if node.fault:
+                raise RunError(node.fault)
+            raise RunError(f"peer(s) {sorted(dead)} gone (Zenoh session closed) at tick "
+                           f"{r.peer_gone['tick'] if r.peer_gone else self.since}; "
+                           f"{node.name} stopped in its safe state"
+                           + ("" if node.in_safe_state() else f" (not reached in {grace} ticks)"))
+
+
 class ProcessRunner:
     def __init__(self, node: Node, sc, run_id: str, run_dir: Path, mode: str, bus,
                  peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
@@ -595,14 +645,7 @@ class ProcessRunner:
         seq = 0
         watch = _Watchdog(self, self.peer_timeout_s if not realtime else 0.0)
         watch.start()
-        # after a peer is gone the node keeps ticking on its last inputs for ``grace``
-        # ticks, so that its watchdogs bring it to its safe state, then the run ends
-        sf = self.sc.safety
-        grace = 5 + max(sf.plant_command_timeout_ticks, sf.slave_master_timeout_ticks,
-                        sf.slave_state_timeout_ticks, sf.master_feedback_timeout_ticks)
-        degraded_from = None
-        dead_at: frozenset = frozenset()
-        safe_ticks = 0          # ticks spent in the safe state since a peer was lost
+        degraded = _DegradedMode(self, grace_ticks(self.sc))
         timer = PeriodicTimer(self.period_ns, epoch + int(self.phase * self.period_ns))
         if realtime:
             per = self.period_ns
@@ -650,34 +693,7 @@ class ProcessRunner:
                         behind = late >= stall_ns
                 elif behind:
                     behind = False
-                if node.fault and degraded_from is None:
-                    degraded_from = k
-                    self._event("fault", k, cause=node.fault)
-                    self.log(f"{node.name}: {node.fault}; running {grace} more ticks (peers' "
-                             f"watchdogs -> safe state), then stopping")
-                if degraded_from is not None and node.fault and k - degraded_from >= grace:
-                    raise RunError(node.fault)
-                if watch.dead and (degraded_from is None or not watch.dead <= dead_at):
-                    # a peer lost: ``grace`` ticks from now - again when a further peer goes
-                    # (the survivor of a chain of exits still gets its watchdogs' time)
-                    first_loss = degraded_from is None
-                    degraded_from, dead_at = k, watch.dead
-                    if first_loss:
-                        self.peer_gone = {"peers": sorted(watch.dead), "tick": k,
-                                          "monotonic_ns": monotonic_ns()}
-                    self._event("peer_gone", k, cause=f"peer(s) {', '.join(sorted(watch.dead))} gone "
-                                                      f"(Zenoh session closed)")
-                    self.log(f"{node.name}: peer(s) {sorted(watch.dead)} gone at tick {k}; "
-                             f"running {grace} more ticks on the last inputs (watchdogs -> safe state)")
-                if degraded_from is not None and node.in_safe_state():
-                    safe_ticks += 1
-                if degraded_from is not None and (k - degraded_from >= grace or safe_ticks > SAFE_HOLD_TICKS):
-                    if node.fault:
-                        raise RunError(node.fault)
-                    raise RunError(f"peer(s) {sorted(watch.dead)} gone (Zenoh session closed) at tick "
-                                   f"{self.peer_gone['tick'] if self.peer_gone else degraded_from}; "
-                                   f"{node.name} stopped in its safe state"
-                                   + ("" if node.in_safe_state() else f" (not reached in {grace} ticks)"))
+                degraded.step(k, watch.dead)        # a fault or a lost peer: grace, then stop
                 t0 = pc()
                 ages = {}
                 inputs = {}

@@ -53,13 +53,11 @@ SURVIVOR_WRAPUP_S = 30.0        # after their last tick: summary, rerun recordin
 
 
 def _survivor_wait_s(sc) -> float:
-    """How long the others may tick on after a process failed: the runtime's grace (5 +
-    the largest watchdog time, ticks in which the watchdogs bring a survivor to its safe
-    state, see common/runtime.py) plus a margin, and 2 s for noticing the loss."""
-    sf = sc.safety
-    grace = 5 + max(sf.plant_command_timeout_ticks, sf.slave_master_timeout_ticks,
-                    sf.slave_state_timeout_ticks, sf.master_feedback_timeout_ticks)
-    return (grace + SURVIVOR_MARGIN_TICKS) * sc.run.period_s + 2.0
+    """How long the others may tick on after a process failed: the runtime's grace
+    (common.runtime.grace_ticks: ticks in which the watchdogs bring a survivor to its safe
+    state) plus a margin, and 2 s for noticing the loss."""
+    from common.runtime import grace_ticks
+    return (grace_ticks(sc) + SURVIVOR_MARGIN_TICKS) * sc.run.period_s + 2.0
 
 
 class _Survivors:

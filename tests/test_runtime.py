@@ -123,3 +123,72 @@ def test_cpu_use_counts_the_loop_thread_within_the_process_and_per_tick():
     assert c["process_s"] >= c["tick_thread_s"] - 0.005      # rusage ticks are coarser
     assert c["tick_thread_us_per_tick"] == pytest.approx(c["tick_thread_s"] * 1e6 / 100, rel=1e-12)
     assert c["process_us_per_tick"] == pytest.approx(c["process_s"] * 1e6 / 100, rel=1e-12)
+
+
+class _FakeNode:
+    name = "plant"
+
+    def __init__(self):
+        self.fault = ""
+        self.safe = False
+
+    def in_safe_state(self):
+        return self.safe
+
+
+class _FakeRunner:
+    def __init__(self):
+        self.node = _FakeNode()
+        self.events = []
+        self.peer_gone = None
+        self.log = lambda msg: None
+
+    def _event(self, kind, k, **kw):
+        self.events.append((kind, k))
+
+
+def _run_until_stop(dm, ticks, dead_at=None, safe_from=None, fault_at=None):
+    """Tick ``dm`` over ``ticks``; returns (tick of the RunError, its message)."""
+    node = dm.r.node
+    for k in ticks:
+        node.safe = safe_from is not None and k >= safe_from
+        if fault_at is not None and k >= fault_at:
+            node.fault = "non-finite state"
+        dead = frozenset(p for t, p in (dead_at or {}).items() if k >= t)
+        try:
+            dm.step(k, dead)
+        except runtime.RunError as e:
+            return k, str(e)
+    return None, ""
+
+
+def test_degraded_mode_stops_at_the_end_of_the_grace_and_restarts_it_per_lost_peer():
+    dm = runtime._DegradedMode(_FakeRunner(), grace=7)
+    k, msg = _run_until_stop(dm, range(100), dead_at={10: "slave"})
+    assert k == 17 and "not reached in 7 ticks" in msg and dm.r.peer_gone["tick"] == 10
+    dm = runtime._DegradedMode(_FakeRunner(), grace=7)
+    k, _ = _run_until_stop(dm, range(100), dead_at={10: "slave", 12: "master"})
+    assert k == 19                                    # the second loss restarts the grace
+    assert [e for e in dm.r.events if e[0] == "peer_gone"] == [("peer_gone", 10), ("peer_gone", 12)]
+
+
+def test_degraded_mode_stops_safe_hold_ticks_after_the_safe_state():
+    dm = runtime._DegradedMode(_FakeRunner(), grace=100)
+    k, msg = _run_until_stop(dm, range(200), dead_at={10: "slave"}, safe_from=12)
+    # safe at ticks 12, 13, ...: the stop comes on the (SAFE_HOLD_TICKS + 1)-th safe tick
+    assert k == 12 + runtime.SAFE_HOLD_TICKS and msg.endswith("stopped in its safe state")
+
+
+def test_degraded_mode_after_a_fault_names_it():
+    dm = runtime._DegradedMode(_FakeRunner(), grace=7)
+    k, msg = _run_until_stop(dm, range(100), fault_at=30)
+    assert k == 37 and msg == "non-finite state" and dm.r.events == [("fault", 30)]
+
+
+def test_grace_is_five_ticks_beyond_the_longest_watchdog():
+    """The paper scenario: the master's 100-tick feedback watchdog is the longest."""
+    from common import config
+    from conftest import PAPER
+    sc = config.load(PAPER)
+    assert sc.safety.master_feedback_timeout_ticks == 100
+    assert runtime.grace_ticks(sc) == 105
