@@ -282,7 +282,7 @@ timeout --foreground -k 10 "$timeout_s" "$QEMU" -nographic -no-reboot -monitor n
     -virtfs "local,path=$root,mount_tag=repo,security_model=none,readonly=on,multidevs=remap" \
     </dev/null >"$log" 2>&1 &
 qpid=$!
-tail -n +1 -s 0.2 -f --pid="$qpid" "$log" | tr -d '\r'
+tail -n +1 -s 0.2 -f --pid="$qpid" "$log" | sed -u 's/\r//g'
 wait "$qpid"
 qrc=$?
 qpid=

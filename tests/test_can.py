@@ -18,6 +18,7 @@ import pytest
 
 from common import canio, schema
 from common.rtclock import monotonic_ns
+from tests._vcan import _vcan_config, socketcan  # noqa: F401  (_vcan_config: a fixture)
 
 ROOT = Path(__file__).resolve().parent.parent
 SOCKETCAN_OK, SOCKETCAN_WHY = canio.socketcan_available("vcan0")
@@ -491,41 +492,139 @@ def test_remote_server_thread_two_client_objects():
 
 # ---------------------------------------------------------------- SocketCAN
 
-socketcan = pytest.mark.skipif(not SOCKETCAN_OK, reason=f"SocketCAN vcan0 unavailable: {SOCKETCAN_WHY}")
+# Run on this machine's vcan0 when it is usable, else inside the vcan guest
+# (scripts/vcan_guest.sh), else skipped with the reason: tests/_vcan.py.
+
+
+def _raw_vcan():
+    return can.Bus(interface="socketcan", channel="vcan0")
+
+
+def _recv_id(bus, fid, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = bus.recv(0.2)
+        if m is not None and m.arbitration_id == fid:
+            return m
+    return None
+
+
+@socketcan
+def test_socketcan_dbc_frames_round_trip_through_the_kernel():
+    """Every DBC frame type encoded, sent on vcan0 by one socket, received by another through
+    the kernel's CAN stack and decoded equals the original (quantised) values."""
+    io = canio.JointIo()
+    tx, rx = _raw_vcan(), _raw_vcan()
+    try:
+        rng = random.Random(7)
+        for k in range(20):
+            for kind in ("status", "command"):
+                for j, fid in enumerate(io.kind(kind).ids):
+                    v = rng.uniform(-3, 3) if kind == "status" else rng.uniform(-120, 120)
+                    data, sat = io.encode(kind, j, v, 65530 + k, 250 + k, state=k % 2)
+                    tx.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+                    m = _recv_id(rx, fid)
+                    assert m is not None and bytes(m.data) == data and m.dlc == 8
+                    assert not (m.is_extended_id or m.is_error_frame or m.is_remote_frame)
+                    k2, j2, dec, lo, ctr = io.decode(m.arbitration_id, m.data)
+                    assert (k2, j2, lo, ctr) == (kind, j, (65530 + k) & 0xFFFF, (250 + k) & 0xFF)
+                    assert dec == io.quantise(kind, [v, v])[j]
+                    assert sat == (abs(v) > 100.0)
+                    if kind == "status":
+                        assert io.decode_state(fid, m.data) == k % 2
+            for msg in io.hb_drives + [io.hb_ctrl]:
+                data = io.encode_heartbeat(msg, k % 4, 0xDEADBEEF - k, k)
+                tx.send(can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False))
+                m = _recv_id(rx, msg.frame_id)
+                assert m is not None and bytes(m.data) == data
+                d = msg.decode(bytes(m.data), decode_choices=False, scaling=False)
+                assert (d["State"], d["RunTag"], d["Counter"]) == (k % 4, 0xDEADBEEF - k, k)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
 
 
 @socketcan
 def test_socketcan_vcan0_round_trip():
+    """The joint buses of plant and slave over vcan0: presence handshake, then both directions
+    delivered as the quantised originals (saturated commands clamped), nothing rejected."""
     run = f"sc{os.getpid()}"
     p = canio.CanJointBus("plant", run, interface="socketcan", channel="vcan0")
     s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0")
     try:
         assert _match(p, s)
         pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
-        cs = schema.Codec(schema.JOINT_STATE, run)
+        cpub, csub = s.publisher(canio.KEY_COMMAND), p.subscriber(canio.KEY_COMMAND, depth=4096)
+        cs, cc = schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run)
         for k in range(50):
             q = (0.01 * k, -0.02 * k, float(k % 2))
-            pub(cs.encode(k, k, monotonic_ns(), q))
+            t_send = monotonic_ns()
+            pub(cs.encode(k, k, t_send, q))
             d = cs.decode(sub.recv(5.0))
             assert d.tick == k and d.values == p.io.quantise_state(q)
+            tau = (5.0 * k - 120.0, -0.5 * k)
+            cpub(cc.encode(k, k, t_send, tau))
+            e = cc.decode(csub.recv(5.0))
+            assert e.tick == k and e.values == p.io.quantise_command(tau)
+        assert s.counts["saturated"] > 0 and p.counts["delivered"] == s.counts["delivered"] == 50
+        for b in (p, s):
+            assert all(b.counts[r] == 0 for r in canio.REASONS), b.counts
     finally:
         p.close()
         s.close()
 
 
 @socketcan
-def test_socketcan_rejects_foreign_frames():
+def test_socketcan_rejects_malformed_and_error_frames():
+    """Through the kernel as on the other buses: unknown, extended, remote and short frames,
+    error frames, a counter jump, an out-of-range value and another run's heartbeat are
+    counted by reason and never delivered; good frames after them are."""
     run = f"sc2{os.getpid()}"
     s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0", presence=False)
-    raw = can.Bus(interface="socketcan", channel="vcan0")
-    try:
-        raw.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
-        for _ in range(100):
+    sub = s.subscriber(canio.KEY_STATE, depth=4096)
+    cs = schema.Codec(schema.JOINT_STATE, run)
+    io = s.io
+    ids = io.status.ids
+    raw = _raw_vcan()
+
+    def send(fid, data=bytes(8), **kw):
+        raw.send(can.Message(arbitration_id=fid, data=data, is_extended_id=kw.pop("ext", False), **kw))
+
+    def settle(reason, n):
+        for _ in range(400):
             s.matching()
-            if s.counts["unknown_id"]:
+            if s.counts[reason] >= n:
                 break
             time.sleep(0.005)
-        assert s.counts["unknown_id"] >= 1
+        return s.counts[reason]
+
+    def good(k, ctrs, q=0.5):
+        for j in (0, 1):
+            send(ids[j], io.encode("status", j, q, k, ctrs[j])[0])
+
+    try:
+        good(0, (0, 0))
+        assert [cs.decode(sub.recv(5.0)).tick] == [0]
+        send(0x123)                                                   # unknown id
+        send(0x181, ext=True)                                         # extended id
+        send(ids[0], b"", is_remote_frame=True, dlc=8)                # remote frame
+        assert settle("unknown_id", 3) == 3
+        send(ids[0], io.encode("status", 0, 0.5, 1, 1)[0][:7])        # wrong length
+        assert settle("length", 1) == 1
+        send(0x20000080, bytes(8), is_error_frame=True, ext=True)     # error frame (bus-off class)
+        assert settle("error_frame", 1) == 1
+        good(1, (5, 1))                                               # counter jump (expects 1)
+        assert settle("counter", 1) == 1
+        big = int(io.status.signals[0].maximum / io.status.signals[0].scale) + 10
+        send(ids[0], io.encode_raw("status", 0, big, 2, 6))           # beyond the DBC range
+        assert settle("range", 1) == 1
+        send(0x701, io.encode_heartbeat(io.hb_drives[0], 0, 12345, 0))   # another run
+        assert settle("foreign_run", 1) == 1
+        assert sub.try_recv() is None
+        good(3, (7, 2), q=1.0)
+        d = cs.decode(sub.recv(5.0))
+        assert d.tick == 3 and d.values == io.quantise_state((1.0, 1.0, 0.0))
+        assert s.counts["delivered"] == 2
     finally:
         raw.shutdown()
         s.close()
