@@ -8,6 +8,7 @@ test run inside the guest: the guest boots once, on the first such test, and run
 (``pytest -rA`` with their node ids); each host test then passes or fails as its guest twin did.
 
 ``VCAN_GUEST=0`` in the environment: never use the guest (the tests are skipped).
+``VCAN_GUEST_FULL=1``: the guest runs the heavy tests too (:func:`socketcan_heavy`).
 ``VCAN_GUEST_RUN_TIMEOUT``: seconds for the whole guest run, setup included (default 900).
 """
 from __future__ import annotations
@@ -29,6 +30,7 @@ from common import canio
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "vcan_guest.sh"
 INSIDE = os.environ.get("VCAN_GUEST") == "1"
+FULL = os.environ.get("VCAN_GUEST_FULL") == "1"
 CHANNEL = "vcan0"
 TESTS: list[str] = []            # node ids of the decorated tests, in definition order
 _OUTCOME = re.compile(r"^(PASSED|FAILED|ERROR|XFAIL|XPASS) (\S+::\S+)")
@@ -124,11 +126,13 @@ def _vcan_config(request):
     _state.setdefault("config", request.config)
 
 
-def socketcan(func):
+def socketcan(func, heavy: bool = False):
     """Decorate a SocketCAN test (see the module's doc).  Not for parametrised tests."""
     rel = Path(inspect.getfile(func)).resolve().relative_to(ROOT).as_posix()
     nodeid = f"{rel}::{func.__name__}"
-    TESTS.append(nodeid)
+    in_guest = not heavy or FULL
+    if in_guest:
+        TESTS.append(nodeid)
 
     @functools.wraps(func)
     def run(*args, **kwargs):
@@ -137,6 +141,9 @@ def socketcan(func):
             return func(*args, **kwargs)
         if INSIDE:
             pytest.fail(f"inside the vcan guest, but {CHANNEL} is unusable: {why}")
+        if not in_guest:
+            pytest.skip(f"SocketCAN: {CHANNEL} unusable here ({why}); this test takes minutes on the "
+                        f"vcan guest's emulated CPU: VCAN_GUEST_FULL=1 runs it there")
         g = guest_run()
         if g.skip:
             pytest.skip(f"SocketCAN: {g.skip}")
@@ -146,3 +153,9 @@ def socketcan(func):
                         f"--- guest output (end) ---\n{g.output[-6000:]}", pytrace=False)
 
     return pytest.mark.usefixtures("_vcan_config")(run)
+
+
+def socketcan_heavy(func):
+    """A SocketCAN test too slow for the guest's emulated CPU in the ordinary suite: it runs
+    where vcan0 is usable, and in the guest only with ``VCAN_GUEST_FULL=1``."""
+    return socketcan(func, heavy=True)

@@ -18,6 +18,7 @@ import pytest
 
 from common import canio, schema
 from common.rtclock import monotonic_ns
+from tests import _vcan
 from tests._vcan import _vcan_config, socketcan  # noqa: F401  (_vcan_config: a fixture)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -628,6 +629,84 @@ def test_socketcan_rejects_malformed_and_error_frames():
     finally:
         raw.shutdown()
         s.close()
+
+
+def _vcan_counters():
+    """The kernel's own counters of vcan0 (`ip -s link show vcan0`)."""
+    import json
+    r = subprocess.run(["ip", "-j", "-s", "link", "show", "vcan0"], capture_output=True, text=True,
+                       timeout=30, check=True)
+    st = json.loads(r.stdout)[0]["stats64"]
+    return {d: (st[d]["packets"], st[d]["bytes"]) for d in ("tx", "rx")}
+
+
+@socketcan
+def test_socketcan_bus_load_agrees_with_the_kernel_counters():
+    """A lock-step exchange of 100 ticks over vcan0: the frames and bytes the kernel counted
+    are the project's (4 data frames a tick + heartbeats, 8 bytes each), and the bus load
+    computed from the kernel's counts is the project's bus-load figure."""
+    run = f"sc3{os.getpid()}"
+    ticks, period = 100, 1e-3
+    before = _vcan_counters()
+    p = canio.CanJointBus("plant", run, interface="socketcan", channel="vcan0")
+    s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0")
+    try:
+        assert _match(p, s)
+        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
+        cpub, csub = s.publisher(canio.KEY_COMMAND), p.subscriber(canio.KEY_COMMAND, depth=4096)
+        cs, cc = schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run)
+        for k in range(ticks):
+            pub(cs.encode(k, k, monotonic_ns(), (0.001 * k, -0.5, 0.0)))
+            assert cs.decode(sub.recv(5.0)).tick == k
+            cpub(cc.encode(k, k, monotonic_ns(), (0.1, -0.1)))
+            assert cc.decode(csub.recv(5.0)).tick == k
+    finally:
+        p.close()
+        s.close()
+    after = _vcan_counters()
+    frames = sum(b.counts["tx_frames"] for b in (p, s))
+    hb = sum(b.counts["heartbeats_tx"] for b in (p, s))
+    assert frames - hb == 4 * ticks
+    tx = [a - b for a, b in zip(after["tx"], before["tx"])]
+    rx = [a - b for a, b in zip(after["rx"], before["rx"])]
+    if _vcan.INSIDE:                               # the guest's vcan0 carries nothing else
+        assert tx[0] == frames and rx == tx, (tx, rx, frames)
+    else:
+        assert tx[0] >= frames
+    assert tx[1] == 8 * tx[0]                      # every frame carries 8 bytes
+    mine = p.bus_load(period)
+    k_frames = (tx[0] if _vcan.INSIDE else frames) - hb        # data frames the kernel carried
+    kernel = canio.bus_load(k_frames / ticks, period, p.params.bitrate_bps, dlc=tx[1] // tx[0])
+    assert kernel["frames_per_s"] == mine["frames_per_s"] == 4000
+    assert kernel["load"]["best"] == mine["load"]["best"] and kernel["load"]["worst"] == mine["load"]["worst"]
+    lo, hi = canio.frame_bits_bounds(8)
+    assert lo <= mine["bits_per_frame"]["given"] <= hi
+
+
+@_vcan.socketcan_heavy
+def test_socketcan_three_process_lockstep_equals_quantised_reference(tmp_path):
+    """`teleop start --joint-io socketcan` in lock-step (three processes, the joint I/O over
+    vcan0 through the kernel) equals the in-process reference with the same quantisation
+    (`teleop sim --joint-io can`), bit for bit; nothing rejected."""
+    import json
+
+    from common import config as _config, sim as _sim
+    from common.compare import diff_runs
+    paper = ROOT / "scenarios" / "paper.toml"
+    ticks = 200
+    out = tmp_path / "socketcan"
+    r = subprocess.run([sys.executable, "-m", "common.cli", "start", "--mode", "lockstep",
+                        "--joint-io", "socketcan", "--ticks", str(ticks), "--out", str(out),
+                        "--no-figures", "--scenario", str(paper)],
+                       capture_output=True, text=True, timeout=1500, start_new_session=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _sim.run_reference(_config.load(paper), tmp_path / "ref", progress=False, ticks=ticks, joint_io="can")
+    d, n, _ = diff_runs(tmp_path / "ref", out)
+    assert n == ticks and all(v == 0.0 for v in d.values()), {k: v for k, v in d.items() if v}
+    for name in ("plant", "slave"):
+        stats = json.loads((out / f"can_{name}.json").read_text())
+        assert stats["interface"] == "socketcan", stats["interface"]
+        assert all(stats["counts"][k] == 0 for k in canio.REASONS), stats["counts"]
 
 
 def test_setup_vcan_script_reports():
