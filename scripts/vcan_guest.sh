@@ -22,7 +22,8 @@
 # CMD's exit status (timeout, crash: see its output).
 #
 # Environment: VCAN_GUEST_TIMEOUT (seconds for one boot-run-poweroff, default 900),
-# VCAN_GUEST_NO_INSTALL=1 (never apt-get install), VCAN_GUEST_CACHE (cache folder).
+# VCAN_GUEST_NO_INSTALL=1 (never apt-get install), VCAN_GUEST_CACHE (cache folder),
+# VCAN_GUEST_QEMU (the QEMU binary, default qemu-system-x86_64).
 # The guest is for functional tests only, never for timing: its CPU is emulated (~27x slower).
 set -uo pipefail
 
@@ -50,7 +51,7 @@ cannot() { echo "vcan_guest: cannot set up the guest: $*" >&2; exit 3; }
 
 # Modules the guest needs; their dependencies are found from the .ko files themselves.
 WANT_MODULES="virtio_pci 9pnet_virtio 9p can can-raw vcan"
-QEMU=qemu-system-x86_64
+QEMU="${VCAN_GUEST_QEMU:-qemu-system-x86_64}"
 BUSYBOX=/bin/busybox
 
 pkg_installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'install ok installed'; }
@@ -274,6 +275,7 @@ trap 'exit 130' INT TERM
 
 # The serial console goes to a log file, shown as it grows; stdin is /dev/null.  timeout
 # --foreground keeps QEMU in this script's process group (a group kill reaches it too).
+: >"$log"
 timeout --foreground -k 10 "$timeout_s" "$QEMU" -nographic -no-reboot -monitor none -serial stdio \
     -accel tcg,thread=multi -cpu max -M q35 -m 2048 -smp 2 -nic none \
     -kernel "$kernel" -initrd "$cache/initrd.cpio" \

@@ -3,6 +3,7 @@ the bus_like through python-can's virtual bus, the python-can-remote stand-in ac
 processes, bus timing.  SocketCAN tests run only where vcan0 exists."""
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
@@ -545,18 +546,27 @@ def test_socketcan_dbc_frames_round_trip_through_the_kernel():
         rx.shutdown()
 
 
-@socketcan
-def test_socketcan_vcan0_round_trip():
-    """The joint buses of plant and slave over vcan0: presence handshake, then both directions
-    delivered as the quantised originals (saturated commands clamped), nothing rejected."""
-    run = f"sc{os.getpid()}"
+@contextlib.contextmanager
+def _vcan_joint_buses(run):
+    """Plant and slave joint buses on vcan0, matched: (p, s, state pub, state sub, command
+    pub, command sub, state codec, command codec); closed at the end."""
     p = canio.CanJointBus("plant", run, interface="socketcan", channel="vcan0")
     s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0")
     try:
         assert _match(p, s)
-        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
-        cpub, csub = s.publisher(canio.KEY_COMMAND), p.subscriber(canio.KEY_COMMAND, depth=4096)
-        cs, cc = schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run)
+        yield (p, s, p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096),
+               s.publisher(canio.KEY_COMMAND), p.subscriber(canio.KEY_COMMAND, depth=4096),
+               schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run))
+    finally:
+        p.close()
+        s.close()
+
+
+@socketcan
+def test_socketcan_vcan0_round_trip():
+    """The joint buses of plant and slave over vcan0: presence handshake, then both directions
+    delivered as the quantised originals (saturated commands clamped), nothing rejected."""
+    with _vcan_joint_buses(f"sc{os.getpid()}") as (p, s, pub, sub, cpub, csub, cs, cc):
         for k in range(50):
             q = (0.01 * k, -0.02 * k, float(k % 2))
             t_send = monotonic_ns()
@@ -567,12 +577,9 @@ def test_socketcan_vcan0_round_trip():
             cpub(cc.encode(k, k, t_send, tau))
             e = cc.decode(csub.recv(5.0))
             assert e.tick == k and e.values == p.io.quantise_command(tau)
-        assert s.counts["saturated"] > 0 and p.counts["delivered"] == s.counts["delivered"] == 50
-        for b in (p, s):
-            assert all(b.counts[r] == 0 for r in canio.REASONS), b.counts
-    finally:
-        p.close()
-        s.close()
+    assert s.counts["saturated"] > 0 and p.counts["delivered"] == s.counts["delivered"] == 50
+    for b in (p, s):
+        assert all(b.counts[r] == 0 for r in canio.REASONS), b.counts
 
 
 @socketcan
@@ -645,24 +652,14 @@ def test_socketcan_bus_load_agrees_with_the_kernel_counters():
     """A lock-step exchange of 100 ticks over vcan0: the frames and bytes the kernel counted
     are the project's (4 data frames a tick + heartbeats, 8 bytes each), and the bus load
     computed from the kernel's counts is the project's bus-load figure."""
-    run = f"sc3{os.getpid()}"
     ticks, period = 100, 1e-3
     before = _vcan_counters()
-    p = canio.CanJointBus("plant", run, interface="socketcan", channel="vcan0")
-    s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0")
-    try:
-        assert _match(p, s)
-        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
-        cpub, csub = s.publisher(canio.KEY_COMMAND), p.subscriber(canio.KEY_COMMAND, depth=4096)
-        cs, cc = schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run)
+    with _vcan_joint_buses(f"sc3{os.getpid()}") as (p, s, pub, sub, cpub, csub, cs, cc):
         for k in range(ticks):
             pub(cs.encode(k, k, monotonic_ns(), (0.001 * k, -0.5, 0.0)))
             assert cs.decode(sub.recv(5.0)).tick == k
             cpub(cc.encode(k, k, monotonic_ns(), (0.1, -0.1)))
             assert cc.decode(csub.recv(5.0)).tick == k
-    finally:
-        p.close()
-        s.close()
     after = _vcan_counters()
     frames = sum(b.counts["tx_frames"] for b in (p, s))
     hb = sum(b.counts["heartbeats_tx"] for b in (p, s))
@@ -707,6 +704,17 @@ def test_socketcan_three_process_lockstep_equals_quantised_reference(tmp_path):
         stats = json.loads((out / f"can_{name}.json").read_text())
         assert stats["interface"] == "socketcan", stats["interface"]
         assert all(stats["counts"][k] == 0 for k in canio.REASONS), stats["counts"]
+
+
+def test_vcan_guest_script_says_why_it_cannot(tmp_path):
+    """Where the guest cannot be set up (here: no QEMU and no installing), the script exits 3
+    with one line saying why: the SocketCAN tests are then skipped with that reason."""
+    env = dict(os.environ, VCAN_GUEST_CACHE=str(tmp_path / "cache"), VCAN_GUEST_NO_INSTALL="1",
+               VCAN_GUEST_QEMU="no-such-qemu-system")
+    r = subprocess.run(["bash", str(_vcan.SCRIPT), "--", "true"], capture_output=True, text=True,
+                       timeout=60, env=env, stdin=subprocess.DEVNULL)
+    why = [ln for ln in r.stderr.splitlines() if ln.startswith("vcan_guest: cannot set up the guest:")]
+    assert r.returncode == 3 and len(why) == 1 and "qemu-system-x86" in why[0], r.stderr
 
 
 def test_setup_vcan_script_reports():
