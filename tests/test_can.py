@@ -692,10 +692,15 @@ def test_socketcan_three_process_lockstep_equals_quantised_reference(tmp_path):
     paper = ROOT / "scenarios" / "paper.toml"
     ticks = 200
     out = tmp_path / "socketcan"
-    r = subprocess.run([sys.executable, "-m", "common.cli", "start", "--mode", "lockstep",
-                        "--joint-io", "socketcan", "--ticks", str(ticks), "--out", str(out),
-                        "--no-figures", "--scenario", str(paper)],
-                       capture_output=True, text=True, timeout=1500, start_new_session=True)
+    cmd = [sys.executable, "-m", "common.cli", "start", "--mode", "lockstep", "--joint-io", "socketcan",
+           "--ticks", str(ticks), "--out", str(out), "--no-figures", "--scenario", str(paper)]
+    env = dict(os.environ)
+    if _vcan.INSIDE:
+        # the emulated CPU: generous start-up bounds, and the in-loop recorder (the ring
+        # recorder's writer processes do not start within their fixed 30 s there)
+        cmd += ["--peer-timeout", "600", "--join-timeout", "600"]
+        env["TELEOP_RECORDER"] = "inline"
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1500, start_new_session=True, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     _sim.run_reference(_config.load(paper), tmp_path / "ref", progress=False, ticks=ticks, joint_io="can")
     d, n, _ = diff_runs(tmp_path / "ref", out)
