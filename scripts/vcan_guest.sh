@@ -284,10 +284,12 @@ timeout --foreground -k 10 "$timeout_s" "$QEMU" -nographic -no-reboot -monitor n
     -virtfs "local,path=$root,mount_tag=repo,security_model=none,readonly=on,multidevs=remap" \
     </dev/null >"$log" 2>&1 &
 qpid=$!
-tail -n +1 -s 0.2 -f --pid="$qpid" "$log" | sed -u 's/\r//g'
-wait "$qpid"
+tail -n +1 -s 0.2 -f --pid="$qpid" "$log" | sed -u 's/\r//g' &
+tpid=$!
+wait "$qpid"        # (a signal to this script interrupts the wait: the trap stops QEMU)
 qrc=$?
 qpid=
+wait "$tpid" 2>/dev/null    # tail ends by itself once QEMU has (after showing the rest)
 t2=$(date +%s.%N)
 rc="$(sed -n "s/^.*VCAN_GUEST_EXIT_${nonce}=\([0-9]*\).*$/\1/p" "$log" | tail -1)"
 run_s="$(awk -v a="$t1" -v b="$t2" 'BEGIN{printf "%.1f", b-a}')"

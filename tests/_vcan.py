@@ -9,7 +9,8 @@ test run inside the guest: the guest boots once, on the first such test, and run
 
 ``VCAN_GUEST=0`` in the environment: never use the guest (the tests are skipped).
 ``VCAN_GUEST_FULL=1``: the guest runs the heavy tests too (:func:`socketcan_heavy`).
-``VCAN_GUEST_RUN_TIMEOUT``: seconds for the whole guest run, setup included (default 900).
+``VCAN_GUEST_RUN_TIMEOUT``: seconds for the whole guest run, setup included (default 900;
+2400 with ``VCAN_GUEST_FULL=1``: the three-process run alone took 13 min there).
 """
 from __future__ import annotations
 
@@ -87,7 +88,7 @@ def guest_run() -> GuestRun:
 
 
 def _boot_and_run(why: str) -> GuestRun:
-    limit = float(os.environ.get("VCAN_GUEST_RUN_TIMEOUT", "900"))
+    limit = float(os.environ.get("VCAN_GUEST_RUN_TIMEOUT", "2400" if FULL else "900"))
     # no plugin autoload inside: importing them costs tens of seconds on the emulated CPU
     cmd = ["bash", str(SCRIPT), "--timeout", str(int(limit) - 30), "--",
            "env", "PYTEST_DISABLE_PLUGIN_AUTOLOAD=1", sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider", *TESTS]
