@@ -1,6 +1,7 @@
 """CAN joint I/O (common/canio.py, common/joint_io.dbc): DBC round trips, rejections,
 the bus_like through python-can's virtual bus, the python-can-remote stand-in across
-processes, bus timing.  SocketCAN tests run only where vcan0 exists."""
+processes, bus timing.  SocketCAN tests run on vcan0 here, or in the vcan guest, or skip
+(tests/_vcan.py)."""
 from __future__ import annotations
 
 import contextlib
