@@ -1,8 +1,10 @@
 """CAN joint I/O (common/canio.py, common/joint_io.dbc): DBC round trips, rejections,
 the bus_like through python-can's virtual bus, the python-can-remote stand-in across
-processes, bus timing.  SocketCAN tests run only where vcan0 exists."""
+processes, bus timing.  SocketCAN tests run on vcan0 here, or in the vcan guest, or skip
+(tests/_vcan.py)."""
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
@@ -20,6 +22,8 @@ from common import canio, schema
 from common.rtclock import monotonic_ns
 from harness import canserver
 from conftest import ROOT
+from tests import _vcan
+from tests._vcan import _vcan_config, socketcan  # noqa: F401  (_vcan_config: a fixture)
 
 SOCKETCAN_OK, SOCKETCAN_WHY = canio.socketcan_available("vcan0")
 
@@ -492,44 +496,233 @@ def test_remote_server_thread_two_client_objects():
 
 # ---------------------------------------------------------------- SocketCAN
 
-socketcan = pytest.mark.skipif(not SOCKETCAN_OK, reason=f"SocketCAN vcan0 unavailable: {SOCKETCAN_WHY}")
+# Run on this machine's vcan0 when it is usable, else inside the vcan guest
+# (scripts/vcan_guest.sh), else skipped with the reason: tests/_vcan.py.
+
+
+def _raw_vcan():
+    return can.Bus(interface="socketcan", channel="vcan0")
+
+
+def _recv_id(bus, fid, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = bus.recv(0.2)
+        if m is not None and m.arbitration_id == fid:
+            return m
+    return None
 
 
 @socketcan
-def test_socketcan_vcan0_round_trip():
-    run = f"sc{os.getpid()}"
+def test_socketcan_dbc_frames_round_trip_through_the_kernel():
+    """Every DBC frame type encoded, sent on vcan0 by one socket, received by another through
+    the kernel's CAN stack and decoded equals the original (quantised) values."""
+    io = canio.JointIo()
+    tx, rx = _raw_vcan(), _raw_vcan()
+    try:
+        rng = random.Random(7)
+        for k in range(20):
+            for kind in ("status", "command"):
+                for j, fid in enumerate(io.kind(kind).ids):
+                    v = rng.uniform(-3, 3) if kind == "status" else rng.uniform(-120, 120)
+                    data, sat = io.encode(kind, j, v, 65530 + k, 250 + k, state=k % 2)
+                    tx.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+                    m = _recv_id(rx, fid)
+                    assert m is not None and bytes(m.data) == data and m.dlc == 8
+                    assert not (m.is_extended_id or m.is_error_frame or m.is_remote_frame)
+                    k2, j2, dec, lo, ctr = io.decode(m.arbitration_id, m.data)
+                    assert (k2, j2, lo, ctr) == (kind, j, (65530 + k) & 0xFFFF, (250 + k) & 0xFF)
+                    assert dec == io.quantise(kind, [v, v])[j]
+                    assert sat == (abs(v) > 100.0)
+                    if kind == "status":
+                        assert io.decode_state(fid, m.data) == k % 2
+            for msg in io.hb_drives + [io.hb_ctrl]:
+                data = io.encode_heartbeat(msg, k % 4, 0xDEADBEEF - k, k)
+                tx.send(can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False))
+                m = _recv_id(rx, msg.frame_id)
+                assert m is not None and bytes(m.data) == data
+                d = msg.decode(bytes(m.data), decode_choices=False, scaling=False)
+                assert (d["State"], d["RunTag"], d["Counter"]) == (k % 4, 0xDEADBEEF - k, k)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+@contextlib.contextmanager
+def _vcan_joint_buses(run):
+    """Plant and slave joint buses on vcan0, matched: (p, s, state pub, state sub, command
+    pub, command sub, state codec, command codec); closed at the end."""
     p = canio.CanJointBus("plant", run, interface="socketcan", channel="vcan0")
     s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0")
     try:
         assert _match(p, s)
-        pub, sub = p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096)
-        cs = schema.Codec(schema.JOINT_STATE, run)
-        for k in range(50):
-            q = (0.01 * k, -0.02 * k, float(k % 2))
-            pub(cs.encode(k, k, monotonic_ns(), q))
-            d = cs.decode(sub.recv(5.0))
-            assert d.tick == k and d.values == p.io.quantise_state(q)
+        yield (p, s, p.publisher(canio.KEY_STATE), s.subscriber(canio.KEY_STATE, depth=4096),
+               s.publisher(canio.KEY_COMMAND), p.subscriber(canio.KEY_COMMAND, depth=4096),
+               schema.Codec(schema.JOINT_STATE, run), schema.Codec(schema.JOINT_COMMAND, run))
     finally:
         p.close()
         s.close()
 
 
 @socketcan
-def test_socketcan_rejects_foreign_frames():
+def test_socketcan_vcan0_round_trip():
+    """The joint buses of plant and slave over vcan0: presence handshake, then both directions
+    delivered as the quantised originals (saturated commands clamped), nothing rejected."""
+    with _vcan_joint_buses(f"sc{os.getpid()}") as (p, s, pub, sub, cpub, csub, cs, cc):
+        for k in range(50):
+            q = (0.01 * k, -0.02 * k, float(k % 2))
+            t_send = monotonic_ns()
+            pub(cs.encode(k, k, t_send, q))
+            d = cs.decode(sub.recv(5.0))
+            assert d.tick == k and d.values == p.io.quantise_state(q)
+            tau = (5.0 * k - 120.0, -0.5 * k)
+            cpub(cc.encode(k, k, t_send, tau))
+            e = cc.decode(csub.recv(5.0))
+            assert e.tick == k and e.values == p.io.quantise_command(tau)
+    assert s.counts["saturated"] > 0 and p.counts["delivered"] == s.counts["delivered"] == 50
+    for b in (p, s):
+        assert all(b.counts[r] == 0 for r in canio.REASONS), b.counts
+
+
+@socketcan
+def test_socketcan_rejects_malformed_and_error_frames():
+    """Through the kernel as on the other buses: unknown, extended, remote and short frames,
+    error frames, a counter jump, an out-of-range value and another run's heartbeat are
+    counted by reason and never delivered; good frames after them are."""
     run = f"sc2{os.getpid()}"
     s = canio.CanJointBus("slave", run, interface="socketcan", channel="vcan0", presence=False)
-    raw = can.Bus(interface="socketcan", channel="vcan0")
-    try:
-        raw.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
-        for _ in range(100):
+    sub = s.subscriber(canio.KEY_STATE, depth=4096)
+    cs = schema.Codec(schema.JOINT_STATE, run)
+    io = s.io
+    ids = io.status.ids
+    raw = _raw_vcan()
+
+    def send(fid, data=bytes(8), **kw):
+        raw.send(can.Message(arbitration_id=fid, data=data, is_extended_id=kw.pop("ext", False), **kw))
+
+    def settle(reason, n):
+        for _ in range(400):
             s.matching()
-            if s.counts["unknown_id"]:
+            if s.counts[reason] >= n:
                 break
             time.sleep(0.005)
-        assert s.counts["unknown_id"] >= 1
+        return s.counts[reason]
+
+    def good(k, ctrs, q=0.5):
+        for j in (0, 1):
+            send(ids[j], io.encode("status", j, q, k, ctrs[j])[0])
+
+    try:
+        good(0, (0, 0))
+        assert [cs.decode(sub.recv(5.0)).tick] == [0]
+        send(0x123)                                                   # unknown id
+        send(0x181, ext=True)                                         # extended id
+        send(ids[0], b"", is_remote_frame=True, dlc=8)                # remote frame
+        assert settle("unknown_id", 3) == 3
+        send(ids[0], io.encode("status", 0, 0.5, 1, 1)[0][:7])        # wrong length
+        assert settle("length", 1) == 1
+        send(0x20000080, bytes(8), is_error_frame=True, ext=True)     # error frame (bus-off class)
+        assert settle("error_frame", 1) == 1
+        good(1, (5, 1))                                               # counter jump (expects 1)
+        assert settle("counter", 1) == 1
+        big = int(io.status.signals[0].maximum / io.status.signals[0].scale) + 10
+        send(ids[0], io.encode_raw("status", 0, big, 2, 6))           # beyond the DBC range
+        assert settle("range", 1) == 1
+        send(0x701, io.encode_heartbeat(io.hb_drives[0], 0, 12345, 0))   # another run
+        assert settle("foreign_run", 1) == 1
+        assert sub.try_recv() is None
+        good(3, (7, 2), q=1.0)
+        d = cs.decode(sub.recv(5.0))
+        assert d.tick == 3 and d.values == io.quantise_state((1.0, 1.0, 0.0))
+        assert s.counts["delivered"] == 2
     finally:
         raw.shutdown()
         s.close()
+
+
+def _vcan_counters():
+    """The kernel's own counters of vcan0 (`ip -s link show vcan0`)."""
+    import json
+    r = subprocess.run(["ip", "-j", "-s", "link", "show", "vcan0"], capture_output=True, text=True,
+                       timeout=30, check=True)
+    st = json.loads(r.stdout)[0]["stats64"]
+    return {d: (st[d]["packets"], st[d]["bytes"]) for d in ("tx", "rx")}
+
+
+@socketcan
+def test_socketcan_bus_load_agrees_with_the_kernel_counters():
+    """A lock-step exchange of 100 ticks over vcan0: the frames and bytes the kernel counted
+    are the project's (4 data frames a tick + heartbeats, 8 bytes each), and the bus load
+    computed from the kernel's counts is the project's bus-load figure."""
+    ticks, period = 100, 1e-3
+    before = _vcan_counters()
+    with _vcan_joint_buses(f"sc3{os.getpid()}") as (p, s, pub, sub, cpub, csub, cs, cc):
+        for k in range(ticks):
+            pub(cs.encode(k, k, monotonic_ns(), (0.001 * k, -0.5, 0.0)))
+            assert cs.decode(sub.recv(5.0)).tick == k
+            cpub(cc.encode(k, k, monotonic_ns(), (0.1, -0.1)))
+            assert cc.decode(csub.recv(5.0)).tick == k
+    after = _vcan_counters()
+    frames = sum(b.counts["tx_frames"] for b in (p, s))
+    hb = sum(b.counts["heartbeats_tx"] for b in (p, s))
+    assert frames - hb == 4 * ticks
+    tx = [a - b for a, b in zip(after["tx"], before["tx"])]
+    rx = [a - b for a, b in zip(after["rx"], before["rx"])]
+    if _vcan.INSIDE:                               # the guest's vcan0 carries nothing else
+        assert tx[0] == frames and rx == tx, (tx, rx, frames)
+    else:
+        assert tx[0] >= frames
+    assert tx[1] == 8 * tx[0]                      # every frame carries 8 bytes
+    mine = p.bus_load(period)
+    k_frames = (tx[0] if _vcan.INSIDE else frames) - hb        # data frames the kernel carried
+    kernel = canio.bus_load(k_frames / ticks, period, p.params.bitrate_bps, dlc=tx[1] // tx[0])
+    assert kernel["frames_per_s"] == mine["frames_per_s"] == 4000
+    assert kernel["load"]["best"] == mine["load"]["best"] and kernel["load"]["worst"] == mine["load"]["worst"]
+    lo, hi = canio.frame_bits_bounds(8)
+    assert lo <= mine["bits_per_frame"]["given"] <= hi
+
+
+@_vcan.socketcan_heavy
+def test_socketcan_three_process_lockstep_equals_quantised_reference(tmp_path):
+    """`teleop start --joint-io socketcan` in lock-step (three processes, the joint I/O over
+    vcan0 through the kernel) equals the in-process reference with the same quantisation
+    (`teleop sim --joint-io can`), bit for bit; nothing rejected."""
+    import json
+
+    from common import config as _config
+    from harness import sim as _sim
+    from harness.compare import diff_runs
+    paper = ROOT / "scenarios" / "paper.toml"
+    ticks = 200
+    out = tmp_path / "socketcan"
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--joint-io", "socketcan",
+           "--ticks", str(ticks), "--out", str(out), "--no-figures", "--scenario", str(paper)]
+    env = dict(os.environ)
+    if _vcan.INSIDE:
+        # the emulated CPU: generous start-up bounds, and the in-loop recorder (the ring
+        # recorder's writer processes do not start within their fixed 30 s there)
+        cmd += ["--peer-timeout", "600", "--join-timeout", "600"]
+        env["TELEOP_RECORDER"] = "inline"
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1500, start_new_session=True, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _sim.run_reference(_config.load(paper), tmp_path / "ref", progress=False, ticks=ticks, joint_io="can")
+    d, n, _ = diff_runs(tmp_path / "ref", out)
+    assert n == ticks and all(v == 0.0 for v in d.values()), {k: v for k, v in d.items() if v}
+    for name in ("plant", "slave"):
+        stats = json.loads((out / f"can_{name}.json").read_text())
+        assert stats["interface"] == "socketcan", stats["interface"]
+        assert all(stats["counts"][k] == 0 for k in canio.REASONS), stats["counts"]
+
+
+def test_vcan_guest_script_says_why_it_cannot(tmp_path):
+    """Where the guest cannot be set up (here: no QEMU and no installing), the script exits 3
+    with one line saying why: the SocketCAN tests are then skipped with that reason."""
+    env = dict(os.environ, VCAN_GUEST_CACHE=str(tmp_path / "cache"), VCAN_GUEST_NO_INSTALL="1",
+               VCAN_GUEST_QEMU="no-such-qemu-system")
+    r = subprocess.run(["bash", str(_vcan.SCRIPT), "--", "true"], capture_output=True, text=True,
+                       timeout=60, env=env, stdin=subprocess.DEVNULL)
+    why = [ln for ln in r.stderr.splitlines() if ln.startswith("vcan_guest: cannot set up the guest:")]
+    assert r.returncode == 3 and len(why) == 1 and "qemu-system-x86" in why[0], r.stderr
 
 
 def test_setup_vcan_script_reports():
