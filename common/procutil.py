@@ -1,10 +1,13 @@
-"""Stopping the processes this program started: by process group, never by name."""
+"""Stopping the processes this program started (by process group, never by name), and SIGTERM
+as Ctrl-C."""
 from __future__ import annotations
 
 import os
 import signal
 import subprocess
+import threading
 import time
+from contextlib import contextmanager
 from typing import Iterable
 
 
@@ -29,3 +32,19 @@ def stop_groups(procs: Iterable[subprocess.Popen], sig=signal.SIGTERM, grace_s: 
             except ProcessLookupError:
                 pass
             p.wait()
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM raises KeyboardInterrupt (so it cleans up like Ctrl-C);
+    the former handler is put back after it.  Only in the main thread (elsewhere: no-op)."""
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        def _term(*_):
+            raise KeyboardInterrupt
+        old = signal.signal(signal.SIGTERM, _term)
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)

@@ -78,9 +78,8 @@ class _Input:
     """One input link: decoding, per-reason rejection counts, and the transport-free
     receiving end (``channel.LinkReceiver``: emulated channel, latest-value semantics)."""
 
-    def __init__(self, spec, codec: schema.Codec, sub, model, max_lead: int, wake=None):
-        self.spec, self.codec, self.sub = spec, codec, sub
-        self.wake = wake            # session-local publisher on the same key: wakes a blocked recv
+    def __init__(self, spec, codec: schema.Codec, sub, model, max_lead: int):
+        self.spec, self.codec, self.sub = spec, codec, sub   # sub: a transport.LinkSubscription
         self.rx = LinkReceiver(spec.offset, spec.delay, spec.initial, model)
         self.rejected = {r: 0 for r in schema.REASONS}
         self.received = 0
@@ -216,11 +215,10 @@ class _Watchdog(threading.Thread):
 
     def _wake(self):
         for inp in self.r.inputs.values():
-            if inp.wake is not None:
-                try:
-                    inp.wake(b"")
-                except Exception:
-                    pass
+            try:
+                inp.sub.wake(b"")
+            except Exception:
+                pass
 
     def run(self):
         last_wake = 0
@@ -268,7 +266,10 @@ class _DegradedMode:
         self.safe_ticks = 0               # ticks spent in the safe state since then
 
     def step(self, k: int, dead: frozenset):
-        r, node, grace = self.r, self.r.node, self.grace
+        node = self.r.node
+        if self.since is None and not dead and not node.fault:
+            return                          # the normal tick: nothing to do
+        r, grace = self.r, self.grace
         if node.fault and self.since is None:
             self.since = k
             r._event("fault", k, cause=node.fault)
@@ -351,8 +352,7 @@ class ProcessRunner:
             model = ChannelModel(getattr(self.sc.channel, attr), spec.link, self.sc.run.period_s)
             # every link bus's subscription can wake its own blocked recv (the watchdog's
             # wake-up: Zenoh's session-local put, CAN's flag)
-            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead,
-                                            sub.wake)
+            self.inputs[spec.link] = _Input(spec, schema.Codec(mt, self.run_id), sub, model, max_lead)
         self.pubs = {}
         for link in n.outputs:
             key, mt, _ = LINKS[link]

@@ -1459,16 +1459,9 @@ def main(args, soak_section=None) -> int:
     cfg = BenchConfig.for_mode(quick, getattr(args, "scenario", None))
     out = Path(getattr(args, "out", None) or f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
     progress = Progress()
-    old_term = None
-    if threading.current_thread() is threading.main_thread():
-        def _term(*_):
-            raise KeyboardInterrupt
-        old_term = signal.signal(signal.SIGTERM, _term)   # SIGTERM cleans up like Ctrl-C
-    try:
+    from common.procutil import sigterm_as_interrupt
+    with sigterm_as_interrupt():                  # SIGTERM cleans up like Ctrl-C
         return _main(cfg, out, quick, progress, soak_section)
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
 
 
 def _main(cfg: BenchConfig, out: Path, quick: bool, progress: Progress, soak_section=None) -> int:

@@ -33,7 +33,6 @@ import os
 import signal
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -646,17 +645,10 @@ def main(args) -> int:
         return 2
     out = Path(args.out or f"runs/soak-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg.out = str(out)
-    old_term = None
-    if threading.current_thread() is threading.main_thread():
-        def _term(*_):
-            raise KeyboardInterrupt
-        old_term = signal.signal(signal.SIGTERM, _term)     # SIGTERM cleans up like Ctrl-C
-    try:
+    from common.procutil import sigterm_as_interrupt
+    with sigterm_as_interrupt():                  # SIGTERM cleans up like Ctrl-C
         print(f"teleop soak: {cfg.runs} run(s), load {cfg.load}, {cfg.ticks or 'all'} ticks -> {out}", flush=True)
         soak, code = run_soak(cfg, out, say=lambda s: print(s, flush=True))
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
     n_ok = sum(r["ok"] for r in soak["runs"])
     print(f"\n{n_ok} of {len(soak['runs'])} run(s) ok; wrote {out / 'soak.md'}, {out / 'soak.json'}"
           + (f", {out / 'soak.png'}" if (out / "soak.png").exists() else ""))
