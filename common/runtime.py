@@ -254,20 +254,22 @@ def grace_ticks(sc) -> int:
 
 class _DegradedMode:
     """What a process does once its node reports a fault or a peer is gone, tick by tick:
-    it keeps ticking for ``grace`` ticks (restarted when a further peer goes: the survivor
-    of a chain of exits still gets its watchdogs' time), and stops (``RunError``) at the
+    it keeps ticking for ``grace`` ticks once the fault or the loss of one of its inputs'
+    producers (restarted when a further producer goes: the survivor of a chain of exits
+    still gets its watchdogs' time), and stops (``RunError``) at the
     end of the grace or ``SAFE_HOLD_TICKS`` ticks after its node reached its safe state.
     Events and log lines go through ``runner`` (``_event``, ``log``, ``peer_gone``)."""
 
     def __init__(self, runner, grace: int):
         self.r, self.grace = runner, grace
-        self.since = None                 # tick of the fault or of the last peer loss
-        self.dead_at: frozenset = frozenset()
+        self.since = None                 # tick of the fault or of the last producer loss
+        self.seen_dead: frozenset = frozenset()
+        self.producers = frozenset(PEERS[i.link] for i in runner.node.inputs)
         self.safe_ticks = 0               # ticks spent in the safe state since then
 
     def step(self, k: int, dead: frozenset):
         node = self.r.node
-        if self.since is None and not dead and not node.fault:
+        if self.since is None and dead <= self.seen_dead and not node.fault:
             return                          # the normal tick: nothing to do
         r, grace = self.r, self.grace
         if node.fault and self.since is None:
@@ -277,15 +279,24 @@ class _DegradedMode:
                   f"watchdogs -> safe state), then stopping")
         if self.since is not None and node.fault and k - self.since >= grace:
             raise RunError(node.fault)
-        if dead and (self.since is None or not dead <= self.dead_at):
-            first_loss = self.since is None
-            self.since, self.dead_at = k, dead
-            if first_loss:
+        if dead and not dead <= self.seen_dead:
+            # every loss is an event; the grace (re)starts only when a producer of one of
+            # this node's inputs is gone. A survivor fed by another survivor ticks on until
+            # that one stops: its safe state follows from its own inputs' watchdogs (the
+            # plant brakes when the slave's commands stop, not when the master dies)
+            new = dead - self.seen_dead
+            self.seen_dead = dead | self.seen_dead
+            if r.peer_gone is None:
                 r.peer_gone = {"peers": sorted(dead), "tick": k, "monotonic_ns": monotonic_ns()}
-            r._event("peer_gone", k, cause=f"peer(s) {', '.join(sorted(dead))} gone "
+            r._event("peer_gone", k, cause=f"peer(s) {', '.join(sorted(new))} gone "
                                            f"(Zenoh session closed)")
-            r.log(f"{node.name}: peer(s) {sorted(dead)} gone at tick {k}; "
-                  f"running {grace} more ticks on the last inputs (watchdogs -> safe state)")
+            if new & self.producers:
+                self.since = k
+                r.log(f"{node.name}: peer(s) {sorted(new)} gone at tick {k}; running {grace} "
+                      f"more ticks on the last inputs (watchdogs -> safe state)")
+            else:
+                r.log(f"{node.name}: peer(s) {sorted(new)} gone at tick {k}; ticking on while "
+                      f"{', '.join(sorted(self.producers - dead))} (its inputs' producers) tick")
         if self.since is not None and node.in_safe_state():
             self.safe_ticks += 1
         if self.since is not None and (k - self.since >= grace or self.safe_ticks > SAFE_HOLD_TICKS):

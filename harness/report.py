@@ -43,10 +43,13 @@ def load_run(run_dir: str | Path):
 def report(run_dir: str | Path, figs: bool = True) -> dict:
     d = Path(run_dir)
     a, complete, sc = load_run(d)
-    if len(a.get("tick", [])) == 0:
-        raise ValueError(f"{d}: the record holds no ticks")
+    n_ticks = len(a.get("tick", []))
+    if n_ticks == 0 and sc is None:
+        raise ValueError(f"{d}: the record holds no ticks and the run directory no scenario.json")
     period = sc.run.period_s if sc is not None else float(a["t_s"][1] - a["t_s"][0])
-    m = metrics.compute(a, period)
+    # a run that ended before its first row (e.g. a host stall at tick 1 under
+    # ``--host-stall fail``) still gets its verdict and events; it has no error metrics
+    m = metrics.compute(a, period) if n_ticks else {"ticks": 0}
     info_path = d / "run.json"
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
     m["mode"] = info.get("mode", "unknown")
@@ -78,7 +81,7 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
     m = {"verdict": m.pop("verdict"), "verdict_reasons": m.pop("verdict_reasons"),
          "exit_status": m.pop("exit_status"), **m}
     (d / "metrics.json").write_text(json.dumps(m, indent=1))
-    if figs:
+    if figs and n_ticks:
         surf = sc.surface.build() if sc is not None else None
         figures.make_all(a, d / "figures", surf, title=f"({m['mode']}, {m['verdict']})",
                          events=m["events"])
@@ -98,11 +101,14 @@ def print_metrics(m):
     keys = ["pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
             "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
             "constraint_violation_max_mm", "contact_force_min_n", "contact_lost_ticks"]
-    for k in keys:
-        v = m.get(k)
-        print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
-    print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
-                                             for k, v in m["grad_angle_err_deg"].items()})
+    if not m.get("ticks"):
+        print("  no tick was recorded: no metrics")
+    else:
+        for k in keys:
+            v = m.get(k)
+            print(f"  {k:40s} {v:.6g}" if isinstance(v, float) else f"  {k:40s} {v}")
+        print("  grad_angle_err_deg at t [s]:", {k: (round(v, 4) if v is not None else None)
+                                                 for k, v in m["grad_angle_err_deg"].items()})
     if m.get("metrics_note"):
         print(f"  NOTE: {m['metrics_note']}")
     if m.get("partial"):

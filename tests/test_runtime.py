@@ -3,6 +3,7 @@ subscription delivers messages at chosen times."""
 import time
 
 import pytest
+from types import SimpleNamespace
 
 from common import schema
 from common.nodes import InputSpec
@@ -126,9 +127,11 @@ def test_cpu_use_counts_the_loop_thread_within_the_process_and_per_tick():
 
 
 class _FakeNode:
+    """The plant: its one input (joint_command) is produced by the slave."""
     name = "plant"
 
     def __init__(self):
+        self.inputs = [SimpleNamespace(link="joint_command")]
         self.fault = ""
         self.safe = False
 
@@ -162,14 +165,30 @@ def _run_until_stop(dm, ticks, dead_at=None, safe_from=None, fault_at=None):
     return None, ""
 
 
-def test_degraded_mode_stops_at_the_end_of_the_grace_and_restarts_it_per_lost_peer():
+def test_degraded_mode_stops_at_the_end_of_the_grace_and_restarts_it_per_lost_producer():
     dm = runtime._DegradedMode(_FakeRunner(), grace=7)
     k, msg = _run_until_stop(dm, range(100), dead_at={10: "slave"})
     assert k == 17 and "not reached in 7 ticks" in msg and dm.r.peer_gone["tick"] == 10
+    # a further loss restarts the grace only when the peer feeds one of the node's inputs:
+    # the master feeds none of the plant's, so its loss at 12 is an event and no restart
     dm = runtime._DegradedMode(_FakeRunner(), grace=7)
     k, _ = _run_until_stop(dm, range(100), dead_at={10: "slave", 12: "master"})
-    assert k == 19                                    # the second loss restarts the grace
+    assert k == 17
     assert [e for e in dm.r.events if e[0] == "peer_gone"] == [("peer_gone", 10), ("peer_gone", 12)]
+
+
+def test_degraded_mode_ticks_on_while_its_producers_live():
+    """The CI failure of 2026-12-17: the master was killed, and the plant's grace (counted
+    from the master's loss) ran out one tick before the slave stopped, so the plant ended
+    with its commands still fresh and never braked. The plant's grace now starts when its
+    own producer (the slave) goes, whenever that is."""
+    dm = runtime._DegradedMode(_FakeRunner(), grace=7)
+    k, _ = _run_until_stop(dm, range(1000), dead_at={10: "master"})
+    assert k is None and dm.r.peer_gone["tick"] == 10          # never stopped by the master
+    dm = runtime._DegradedMode(_FakeRunner(), grace=20)
+    k, msg = _run_until_stop(dm, range(1000), dead_at={10: "master", 300: "slave"}, safe_from=303)
+    assert k == 303 + runtime.SAFE_HOLD_TICKS and msg.endswith("stopped in its safe state")
+    assert "tick 10" in msg                                      # the first loss is named
 
 
 def test_degraded_mode_stops_safe_hold_ticks_after_the_safe_state():

@@ -113,6 +113,29 @@ def test_reference_run_of_a_lossy_link_is_a_safety_stop_with_its_events(tmp_path
     assert kinds[("plant", "brake")] == 1019 and kinds[("slave", "freeze")] == 1020
 
 
+def test_report_of_a_run_that_ended_before_its_first_row(tmp_path):
+    """A host stall at tick 1 under ``--host-stall fail`` ends a run before any record row
+    (seen in a fresh clone on 2026-12-17: start exited 1, "the record holds no ticks", and
+    no metrics.json). The report still gives the verdict, its reasons and exit status."""
+    from common import config
+    from common.record import Recorder
+    from harness import report
+    sc = config.load(PAPER)
+    (tmp_path / "scenario.json").write_text(json.dumps(config.to_dict(sc)))
+    (tmp_path / "run.json").write_text(json.dumps({"mode": "realtime",
+                                                   "started": ["plant", "slave", "master"]}))
+    for n in ("plant", "slave", "master"):
+        Recorder(tmp_path / f"record_{n}.arrows", [f"{n}_x"]).close()       # no rows
+        (tmp_path / f"meta_{n}.json").write_text(json.dumps(
+            {"error": "host stall of 31.0 ms at tick 1 (policy fail)", "events": []}))
+    m = report.report(tmp_path)
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk["verdict"] == m["verdict"] == "host_stall"
+    assert on_disk["exit_status"] == verdict.EXIT["host_stall"]
+    assert m["ticks"] == 0 and m["partial"] and "0 of 10000 ticks" in m["partial_reason"]
+    assert "pos_err_rms_mm" not in m and not (tmp_path / "figures").exists()
+
+
 # ----------------------------------------------------------------------- real-time runs
 
 def _start(tmp_path, tag, ticks, *extra):
