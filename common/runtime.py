@@ -22,6 +22,7 @@ publishers are matched and sends ``hello``; the plant (leader) waits for the oth
 from __future__ import annotations
 
 import collections
+import copy
 import gc
 import resource
 import json
@@ -51,6 +52,8 @@ MAX_EVENTS = 1000
 RING_ROWS_MAX = 65536
 SAFE_HOLD_TICKS = 5            # a survivor stops after this many ticks in its safe state
 MAX_PAUSE_TICKS = 1000         # a longer host stall is not paused: the run ends (host_stall)
+WARM_UP_TICKS = 200            # ticks of a copy of the node (and codecs, links) run before the
+                               # epoch: the first real ticks find their code paths warm
 LAST_WORDS_S = 0.5             # lock-step: how long the messages a departed peer sent may trail
                                # its liveliness token (another transport, e.g. CAN, is slower)
 
@@ -619,6 +622,39 @@ class ProcessRunner:
         return max(0, monotonic_ns() - timer.deadline_ns(k))
 
     # ------------------------------------------------------------------ the loop
+    def _warm_up(self, ticks: int = WARM_UP_TICKS):
+        """Before the handshake: run ``ticks`` ticks of a *copy* of the node on its initial
+        inputs, and encode, decode and select messages on copies of the links, so that the
+        run's first ticks do not pay for cold code paths (CPython specialises bytecode on its
+        first executions; first calls into numpy, struct and the codecs). Nothing is
+        published or recorded and the node itself is untouched (same results, bit for bit).
+        ``TELEOP_WARMUP=0`` (for A/B measurements only) skips it."""
+        self.warm_up = {"ticks": 0, "ms": 0.0}
+        if os.environ.get("TELEOP_WARMUP", "1") == "0" or ticks <= 0:
+            return
+        t0 = time.perf_counter()
+        try:
+            node = copy.deepcopy(self.node)
+            rxs = {link: copy.deepcopy(inp.rx) for link, inp in self.inputs.items()}
+        except Exception as e:                  # e.g. a node holding an OS resource
+            self.log(f"{self.node.name}: no warm-up ({type(e).__name__}: {e})")
+            return
+        inputs = {s.link: s.initial for s in node.inputs}
+        ages = {s.link: 0 for s in node.inputs}
+        now = monotonic_ns()
+        n = min(ticks, node.last - node.first + 1)
+        for j in range(n):
+            k = node.first + j
+            outs, _ = node.tick(k, inputs, ages)
+            for link, vals in outs.items():
+                self.pubs[link][1].encode(k, j, now, vals)
+            for link, stamp in node.needed(k).items():
+                inp = self.inputs[link]
+                d = inp.codec.decode(inp.codec.encode(k, j, now, inp.spec.initial))
+                rxs[link].offer(d.tick, d.values)
+                rxs[link].select(k, stamp)
+        self.warm_up = {"ticks": n, "ms": (time.perf_counter() - t0) * 1e3}
+
     def run(self) -> dict:
         node, dt = self.node, self.sc.run.period_s
         live = None
@@ -650,6 +686,7 @@ class ProcessRunner:
                 r.wait_ready()
         self._recorders = {"record": rec, "timing": trec}
         self._sched_desc = describe_scheduling()     # as ticking (the wrap-up drops it)
+        self._warm_up()
         epoch = self.handshake()
         self._epoch = epoch
         realtime = self.mode == "realtime"
@@ -852,7 +889,7 @@ class ProcessRunner:
         return {"process": self.node.name, "mode": self.mode, "run_id": self.run_id,
                 "last_tick": k, "ticks": self.node.last - self.node.first + 1,
                 "wall_time_s": wall, "error": error, "error_monotonic_ns": self.error_ns,
-                "peer_gone": self.peer_gone,
+                "peer_gone": self.peer_gone, "warm_up": getattr(self, "warm_up", None),
                 "events": self.events, "events_dropped": self.events_dropped,
                 "host_stall_policy": self.host_stall,
                 "safety": {k: v for k, v in (("protective_stop", getattr(self.node, "stopped", "")),

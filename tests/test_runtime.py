@@ -211,3 +211,41 @@ def test_grace_is_five_ticks_beyond_the_longest_watchdog():
     sc = config.load(PAPER)
     assert sc.safety.master_feedback_timeout_ticks == 100
     assert runtime.grace_ticks(sc) == 105
+
+
+@pytest.mark.parametrize("name", ["plant", "slave", "master"])
+def test_warm_up_leaves_the_node_and_its_links_untouched(name):
+    """The warm-up ticks a copy: the node's next ticks equal those of a node that was not
+    warmed up, bit for bit, and its links' receivers are unchanged (a warm-up on the node
+    itself would shift its state by 200 ticks)."""
+    import importlib
+    from conftest import PAPER
+    from common import config
+    from common.channel import ChannelModel
+    from common.nodes import LINKS
+    sc = config.with_ticks(config.load(PAPER), 400)
+    cls = {"plant": "plant_proc.node:PlantNode", "slave": "slave_proc.node:SlaveNode",
+           "master": "master_proc.node:MasterNode"}[name]
+    mod, _, attr = cls.partition(":")
+    make = getattr(importlib.import_module(mod), attr)
+
+    def runner(node):
+        r = SimpleNamespace(node=node, log=lambda m: None, inputs={}, pubs={})
+        for spec in node.inputs:
+            key, mt, ch = LINKS[spec.link]
+            model = ChannelModel(getattr(sc.channel, ch), spec.link, sc.run.period_s)
+            r.inputs[spec.link] = _Input(spec, schema.Codec(mt, RUN), _FakeSub([]), model, 10)
+        for link in node.outputs:
+            r.pubs[link] = (None, schema.Codec(LINKS[link][1], RUN))
+        return r
+
+    warm, cold = make(sc), make(sc)
+    rw = runner(warm)
+    runtime.ProcessRunner._warm_up(rw)
+    assert rw.warm_up["ticks"] == runtime.WARM_UP_TICKS
+    assert all(i.rx.last_stamp == runner(cold).inputs[l].rx.last_stamp for l, i in rw.inputs.items())
+    inputs = {s.link: s.initial for s in warm.inputs}
+    ages = {s.link: 0 for s in warm.inputs}
+    for k in range(warm.first, warm.first + 20):
+        assert warm.tick(k, inputs, ages) == cold.tick(k, inputs, ages)
+
