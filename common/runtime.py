@@ -687,7 +687,22 @@ class ProcessRunner:
         self._recorders = {"record": rec, "timing": trec}
         self._sched_desc = describe_scheduling()     # as ticking (the wrap-up drops it)
         self._warm_up()
-        epoch = self.handshake()
+        # no garbage collection inside the loop: what set-up left is collected and frozen
+        # (never scanned again) and the collector is off while ticking; it runs once after
+        # (cyclic garbage of the loop, counted in the summary). Done before the handshake:
+        # after the start message all three processes have only the 0.3 s to the epoch, at
+        # real-time priority, and a collection there (tens of ms) made the others late
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            epoch = self.handshake()
+        except BaseException:
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
+            raise
         self._epoch = epoch
         realtime = self.mode == "realtime"
         seq = 0
@@ -709,15 +724,8 @@ class ProcessRunner:
         last_pub = 0
         behind = False
         stall_ns = self.host_stall_ns
-        # no garbage collection inside the loop: what set-up left is frozen (never scanned),
-        # the collector is off while ticking and runs once after (cyclic garbage of the loop,
-        # counted in the summary)
         self._steal_sample()
-        gc_was_enabled = gc.isenabled()
         cpu0 = None
-        gc.collect()
-        gc.freeze()
-        gc.disable()
         try:
             if not realtime:
                 sleep_until_ns(epoch)
