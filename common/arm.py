@@ -48,6 +48,8 @@ class PlanarArm:
     gravity [m/s^2] acting along -y (0 for a horizontal arm).
     """
 
+    dim = 2           # task space (x, y)
+
     def __init__(self, lengths, masses, com_fractions=None, inertias=None, friction=None,
                  gravity: float = 0.0):
         n = len(lengths)
@@ -242,6 +244,21 @@ class PlanarArm:
         jd = (-sum(li * c * w * w for li, c, w in zip(self.l, cs, thd)),
               -sum(li * s_ * w * w for li, s_, w in zip(self.l, sn, thd)))
         return ArmTerms(H, N, x, J, jd)
+
+
+    # ---------------------------------------------------------------- n-joint path (numpy)
+    def dyn(self, q, qd):
+        """``terms`` as numpy arrays (H, N, x, J, Jdot qd): the interface of the n-joint
+        cores, shared with ``common.pinarm.PinArm``."""
+        import numpy as np
+        t = self.terms(tuple(float(v) for v in q), tuple(float(v) for v in qd))
+        return (np.array(t.H), np.array(t.N), np.array(t.x), np.array(t.J), np.array(t.Jdot_qd))
+
+    def fkj(self, q):
+        """(x, J) as numpy arrays (n-joint path)."""
+        import numpy as np
+        q = tuple(float(v) for v in q)
+        return np.array(self.fk(q)), np.array(self.jacobian(q))
 
 
 def _suffix(v: list[float]) -> Vec:

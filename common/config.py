@@ -57,57 +57,143 @@ class Run(_S, kw_only=True):
 
 
 class Arm(_S, kw_only=True):
-    lengths_m: list[Pos]
-    masses_kg: list[Pos]
+    """``kind = "planar"``: the hand-written planar arm of ``lengths_m``/``masses_kg``
+    (``common.arm``; the 2-link paper arm keeps its fast path), task space (x, y).
+    ``kind = "urdf"``: any serial arm from a URDF through Pinocchio (``common.pinarm``),
+    from the file ``urdf`` (relative paths: to the working directory, else the repository)
+    or the example-robot-data model ``model`` (e.g. "panda"), with the tip point at the
+    frame ``tip_frame`` (plus ``tip_offset_m`` in that frame), the joints ``locked_joints``
+    held at their rest value, gravity ``gravity_mps2`` along -z of the URDF's world, and
+    ``rest_rad`` (one entry per moving joint) the start and null-space posture; task space
+    (x, y, z).  ``friction_nms`` (viscous, per joint) in both."""
+
+    kind: Literal["planar", "urdf"] = "planar"
+    lengths_m: list[Pos] | None = None
+    masses_kg: list[Pos] | None = None
     com_fractions: list[Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]] | None = None
     inertias_kgm2: list[NonNeg] | None = None
     friction_nms: list[NonNeg] | None = None
     gravity_mps2: NonNeg = 0.0
+    urdf: str | None = None
+    model: str | None = None
+    tip_frame: str | None = None
+    tip_offset_m: list[float] | None = None
+    locked_joints: list[str] = msgspec.field(default_factory=list)
+    rest_rad: list[float] | None = None
 
     def __post_init__(self):
-        n = len(self.lengths_m)
-        _need(n >= 1, "lengths_m", "at least one link")
-        for k in ("masses_kg", "com_fractions", "inertias_kgm2", "friction_nms"):
+        if self.kind == "planar":
+            for k in ("urdf", "model", "tip_frame", "tip_offset_m"):
+                _need(getattr(self, k) is None, k, 'only for kind = "urdf"')
+            _need(not self.locked_joints, "locked_joints", 'only for kind = "urdf"')
+            for k in ("lengths_m", "masses_kg"):
+                _need(getattr(self, k) is not None, k, 'missing required field (kind = "planar")')
+            n = len(self.lengths_m)
+            _need(n >= 1, "lengths_m", "at least one link")
+            for k in ("masses_kg", "com_fractions", "inertias_kgm2", "friction_nms", "rest_rad"):
+                v = getattr(self, k)
+                _need(v is None or len(v) == n, k, f"needs {n} entries (one per link), got {len(v) if v else 0}")
+            if self.rest_rad is not None:
+                _finite(self.rest_rad, "rest_rad")
+            return
+        for k in ("lengths_m", "masses_kg", "com_fractions", "inertias_kgm2"):
+            _need(getattr(self, k) is None, k, 'only for kind = "planar" (a URDF gives the inertias)')
+        _need((self.urdf is None) != (self.model is None), "urdf", "give exactly one of urdf or model")
+        _need(self.tip_frame is not None, "tip_frame", 'required for kind = "urdf"')
+        _need(self.rest_rad is not None, "rest_rad", 'required for kind = "urdf" (start and null-space posture)')
+        _finite(self.rest_rad, "rest_rad")
+        if self.tip_offset_m is not None:
+            _need(len(self.tip_offset_m) == 3, "tip_offset_m", "needs 3 entries (x, y, z)")
+            _finite(self.tip_offset_m, "tip_offset_m")
+        arm = self.build()          # loads the URDF: errors name the key
+        n = arm.n
+        for k in ("friction_nms", "rest_rad"):
             v = getattr(self, k)
-            _need(v is None or len(v) == n, k, f"needs {n} entries (one per link), got {len(v) if v else 0}")
+            _need(v is None or len(v) == n, k,
+                  f"needs {n} entries (one per moving joint of the model), got {len(v)}")
+
+    @property
+    def n(self) -> int:
+        return len(self.lengths_m) if self.kind == "planar" else len(self.rest_rad)
+
+    @property
+    def dim(self) -> int:
+        """Task-space dimension: 2 for planar arms, 3 for URDF arms."""
+        return 2 if self.kind == "planar" else 3
 
     def build(self):
-        from .arm import PlanarArm
-        return PlanarArm(self.lengths_m, self.masses_kg, self.com_fractions, self.inertias_kgm2,
-                         self.friction_nms, self.gravity_mps2)
+        if self.kind == "planar":
+            from .arm import PlanarArm
+            return PlanarArm(self.lengths_m, self.masses_kg, self.com_fractions, self.inertias_kgm2,
+                             self.friction_nms, self.gravity_mps2)
+        from .pinarm import load_urdf_arm
+        return load_urdf_arm(urdf=self.urdf, model=self.model, tip_frame=self.tip_frame,
+                             tip_offset=tuple(self.tip_offset_m or (0.0, 0.0, 0.0)),
+                             locked=tuple(self.locked_joints),
+                             friction=tuple(self.friction_nms) if self.friction_nms else None,
+                             gravity=self.gravity_mps2)
+
+    def rest(self) -> tuple[float, ...]:
+        return tuple(self.rest_rad) if self.rest_rad is not None else (0.0,) * self.n
 
 
 class Surface(_S, kw_only=True):
-    """``kind`` = circle (center_m, radius_m, side), plane (point_m, normal), ellipse
-    (center_m, semi_axes_m, side)."""
+    """``kind`` = circle (center_m, radius_m, side), ellipse (center_m, semi_axes_m, side)
+    and plane (point_m, normal) in the plane of a planar arm (2 entries each); plane,
+    sphere (center_m, radius_m, side) and cylinder (center_m: a point of the axis, axis,
+    radius_m, side) in the 3-D task space of a URDF arm (3 entries each)."""
 
-    kind: Literal["circle", "plane", "ellipse"] = "circle"
+    kind: Literal["circle", "plane", "ellipse", "sphere", "cylinder"] = "circle"
     center_m: list[float] | None = None
     radius_m: Pos | None = None
     semi_axes_m: list[Pos] | None = None
     point_m: list[float] | None = None
     normal: list[float] | None = None
+    axis: list[float] | None = None
     side: Literal["outside", "inside"] = "outside"
 
     def __post_init__(self):
         req = {"circle": ("center_m", "radius_m"), "plane": ("point_m", "normal"),
-               "ellipse": ("center_m", "semi_axes_m")}[self.kind]
+               "ellipse": ("center_m", "semi_axes_m"), "sphere": ("center_m", "radius_m"),
+               "cylinder": ("center_m", "axis", "radius_m")}[self.kind]
         for k in req:
             _need(getattr(self, k) is not None, k, f"required for kind = {self.kind!r}")
-        for k in ("center_m", "point_m", "normal", "semi_axes_m"):
+        used = set(req) | {"side"}
+        for k in ("center_m", "radius_m", "semi_axes_m", "point_m", "normal", "axis"):
+            _need(k in used or getattr(self, k) is None, k, f"not used by kind = {self.kind!r}")
+        dim = self.dim
+        for k in ("center_m", "point_m", "normal", "semi_axes_m", "axis"):
             v = getattr(self, k)
             if v is not None:
-                _need(len(v) == 2, k, "needs 2 entries (x, y)")
+                _need(len(v) == dim, k, f"needs {dim} entries ({', '.join('xyz'[:dim])})"
+                      + (" (a plane has 2 in a planar task space, 3 in a spatial one)"
+                         if self.kind == "plane" else ""))
                 _finite(v, k)
-        if self.normal is not None:
-            _need(math.hypot(*self.normal) > 0, "normal", "must be non-zero")
+        for k in ("normal", "axis"):
+            v = getattr(self, k)
+            if v is not None:
+                _need(math.hypot(*v) > 0, k, "must be non-zero")
+
+    @property
+    def dim(self) -> int:
+        """Task-space dimension of the shape: 2 (circle, ellipse, 2-entry plane) or 3."""
+        if self.kind in ("sphere", "cylinder"):
+            return 3
+        if self.kind == "plane":
+            return len(self.point_m) if len(self.point_m) in (2, 3) else 2
+        return 2
 
     def build(self):
         from .surface import make_surface
         if self.kind == "circle":
             return make_surface("circle", center_m=self.center_m, radius_m=self.radius_m, side=self.side)
         if self.kind == "plane":
-            return make_surface("plane", point_m=self.point_m, normal=self.normal)
+            return make_surface("plane" if self.dim == 2 else "plane3", point_m=self.point_m, normal=self.normal)
+        if self.kind == "sphere":
+            return make_surface("sphere", center_m=self.center_m, radius_m=self.radius_m, side=self.side)
+        if self.kind == "cylinder":
+            return make_surface("cylinder", center_m=self.center_m, axis=self.axis,
+                                radius_m=self.radius_m, side=self.side)
         return make_surface("ellipse", center_m=self.center_m, semi_axes_m=self.semi_axes_m, side=self.side)
 
 
@@ -156,7 +242,8 @@ class Estimator(_S, kw_only=True):
     initial_gradient: list[float]
 
     def __post_init__(self):
-        _need(len(self.initial_gradient) == 2, "initial_gradient", "needs 2 entries")
+        _need(len(self.initial_gradient) in (2, 3), "initial_gradient",
+              "needs 2 entries (planar arm) or 3 (URDF arm)")
         _finite(self.initial_gradient, "initial_gradient")
         _need(abs(math.hypot(*self.initial_gradient) - 1.0) < 1e-9, "initial_gradient",
               "must be a unit vector (the estimator keeps its norm, (20))")
@@ -168,6 +255,8 @@ class SlaveController(_S, kw_only=True):
     K_is: list[NonNeg]
     k_Fis: NonNeg
     elbow: Literal["up", "down"] = "up"
+    gravity_compensation: bool = False      # add g(q) to (23) (what a torque-controlled arm's drives do)
+    null_space_gain: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.002   # n-joint IK, per tick (docs/model.md)
 
 
 class Slave(_S, kw_only=True):
@@ -232,10 +321,13 @@ class HumanPath(_S, kw_only=True):
     arc: Literal["short", "long"] = "short"
 
     def __post_init__(self):
+        dim = len(self.start_m)
         for k in ("start_m", "end_m"):
-            _need(len(getattr(self, k)) == 2, k, "needs 2 entries (x, y)")
+            _need(len(getattr(self, k)) in (2, 3), k, "needs 2 entries (x, y) or 3 (x, y, z)")
+            _need(len(getattr(self, k)) == dim, k, f"needs {dim} entries, as start_m")
             _finite(getattr(self, k), k)
         if self.kind == "arc":
+            _need(dim == 2, "kind", 'an arc is planar: use kind = "line" in 3-D')
             _need(self.center_m is not None and len(self.center_m) == 2, "center_m",
                   "an arc needs center_m = [x, y]")
             r0 = math.dist(self.start_m, self.center_m)
@@ -261,6 +353,7 @@ class Human(_S, kw_only=True):
     k_Fh: NonNeg
     k_Fih: NonNeg
     elbow: Literal["up", "down"] = "up"
+    null_space_gain: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.002   # n-joint IK of q_d, per tick
     path: HumanPath
     force: Force = Force()
 
@@ -361,9 +454,20 @@ class Scenario(_S, kw_only=True):
     can: Can = Can()
 
     def __post_init__(self):
-        n = len(self.arm.lengths_m)
-        _need(n == 2, "arm.lengths_m",
-              "the paper's scheme needs a square task Jacobian (Assumption 1): 2 links")
+        n, dim = self.arm.n, self.arm.dim
+        _need(self.surface.dim == dim, "surface.kind",
+              f"a {self.surface.kind} in {self.surface.dim}-D, but the arm's task space is {dim}-D "
+              + ("(planar arm: circle, ellipse, plane with 2-entry point_m/normal)" if dim == 2
+                 else "(URDF arm: plane, sphere or cylinder with 3-entry vectors)"))
+        _need(len(self.slave.estimator.initial_gradient) == dim, "slave.estimator.initial_gradient",
+              f"needs {dim} entries (the arm's task space)")
+        _need(len(self.human.path.start_m) == dim, "human.path.start_m",
+              f"needs {dim} entries (the arm's task space)")
+        _need(n >= dim, "arm", f"{n} joints cannot move the tip in a {dim}-D task space")
+        if not self.is_paper_arm:
+            _need(self.master.kind == "ideal", "master.kind",
+                  'only "ideal" for arms other than the 2-link planar one')
+            _need(self.master.arm is None, "master.arm", "the n-joint master is the slave arm")
         for sec, obj, keys in (("slave.controller", self.slave.controller, ("K_ps", "K_vs", "K_is")),
                                ("human", self.human, ("K_ph", "K_vh", "K_ih"))):
             for k in keys:
@@ -373,21 +477,28 @@ class Scenario(_S, kw_only=True):
         _need(self.master.k_Fv + self.human.k_Fh > 0, "master.k_Fv",
               "master.k_Fv + human.k_Fh must be positive (the master's normal force balance)")
         if self.master.arm is not None:
-            _need(len(self.master.arm.lengths_m) == n, "master.arm.lengths_m",
+            _need(len(self.master.arm.lengths_m or ()) == n, "master.arm.lengths_m",
                   f"master and slave arms need the same number of joints ({n})")
         surf = self.surface.build()
         start = self.human.path.start_m
         off = surf.phi(start)
         _need(abs(off) < 1e-6, "human.path.start_m",
               f"the start point must lie on the surface (phi = {off * 1e3:.4g} mm)")
-        reach = sum(self.arm.lengths_m)
-        for k in ("start_m", "end_m"):
-            p = getattr(self.human.path, k)
-            _need(math.hypot(*p) < reach, f"human.path.{k}", f"out of the arm's reach ({reach} m)")
+        if self.arm.kind == "planar":
+            reach = sum(self.arm.lengths_m)
+            for k in ("start_m", "end_m"):
+                p = getattr(self.human.path, k)
+                _need(math.hypot(*p) < reach, f"human.path.{k}", f"out of the arm's reach ({reach} m)")
 
     @property
     def n(self) -> int:
-        return len(self.arm.lengths_m)
+        return self.arm.n
+
+    @property
+    def is_paper_arm(self) -> bool:
+        """The 2-link planar arm: the hand-written fast path of every core (bit-identical
+        to the paper reference run); everything else takes the n-joint path."""
+        return self.arm.kind == "planar" and self.arm.n == 2
 
 
 def loads(text: str | bytes, source: str = "<string>") -> Scenario:

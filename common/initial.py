@@ -28,8 +28,13 @@ class Initial(NamedTuple):
 def initial_conditions(sc) -> Initial:
     arm = sc.arm.build()
     x0 = tuple(sc.human.path.start_m)
-    q0 = arm.ik(x0, -1 if sc.slave.controller.elbow == "up" else 1)
+    if sc.is_paper_arm:
+        q0 = arm.ik(x0, -1 if sc.slave.controller.elbow == "up" else 1)
+    else:                 # n joints: the IK solution nearest the rest posture (common.ik)
+        from .ik import RedundantIK
+        q0 = tuple(float(v) for v in RedundantIK(arm, sc.arm.rest(), 0.5).rest_posture(x0))
     jhat0 = tuple(sc.slave.estimator.initial_gradient)
-    mc0 = MasterCommand(x0, (0.0, 0.0), DesiredForce(sc.human.force)(0.0))
-    fb0 = SlaveFeedback(0.0, jhat0, arm.fk(q0), (0.0, 0.0))
+    zero = (0.0,) * len(x0)
+    mc0 = MasterCommand(x0, zero, DesiredForce(sc.human.force)(0.0))
+    fb0 = SlaveFeedback(0.0, jhat0, arm.fk(q0), zero)
     return Initial(q0, x0, jhat0, q0, mc0, (0.0,) * arm.n, fb0)

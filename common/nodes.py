@@ -92,8 +92,12 @@ class Node:
 
 
 def clamp_torque(tau, limits):
-    """Drive saturation of a 2-joint torque: each value within +-its limit [N m] (``tau``
-    itself when it is inside)."""
+    """Drive saturation of a joint torque: each value within +-its limit [N m] (``tau``
+    itself when it is inside; the 2-joint case written out)."""
+    if len(limits) != 2:
+        if all(-m <= t <= m for t, m in zip(tau, limits)):
+            return tau
+        return tuple(max(-m, min(m, t)) for t, m in zip(tau, limits))
     m0, m1 = limits
     t0, t1 = tau
     if not (-m0 <= t0 <= m0 and -m1 <= t1 <= m1):

@@ -79,7 +79,10 @@ class MasterCommand(NamedTuple):
 
     @classmethod
     def from_values(cls, v) -> MasterCommand:
-        return cls((v[0], v[1]), (v[2], v[3]), v[4])
+        if len(v) == 5:
+            return cls((v[0], v[1]), (v[2], v[3]), v[4])
+        m = (len(v) - 1) // 2          # the n-joint path's 3-D task space (in-process only)
+        return cls(tuple(v[:m]), tuple(v[m:2 * m]), v[2 * m])
 
 
 class SlaveFeedback(NamedTuple):
@@ -97,7 +100,11 @@ class SlaveFeedback(NamedTuple):
 
     @classmethod
     def from_values(cls, v) -> SlaveFeedback:
-        return cls(v[0], (v[1], v[2]), (v[3], v[4]), (v[5], v[6]), v[7])
+        if len(v) == 8:
+            return cls(v[0], (v[1], v[2]), (v[3], v[4]), (v[5], v[6]), v[7])
+        m = (len(v) - 2) // 3          # the n-joint path's 3-D task space (in-process only)
+        return cls(v[0], tuple(v[1:1 + m]), tuple(v[1 + m:1 + 2 * m]), tuple(v[1 + 2 * m:1 + 3 * m]),
+                   v[1 + 3 * m])
 
 GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_rad_s_0", 1e5),
                                        ("qd_rad_s_1", 1e5), ("lambda_s_n", 1e7), ("phi_m", 1e3),

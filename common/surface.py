@@ -11,10 +11,17 @@ from __future__ import annotations
 import math
 from typing import Callable, Protocol
 
+import numpy as np
+
 from .linalg import Vec
 
 
 class Surface(Protocol):
+    dim: int          # task-space dimension: 2 (planar arms) or 3 (spatial arms)
+
+    def evaln(self, x) -> tuple[float, "np.ndarray", "np.ndarray"]:
+        """(phi, gradient (dim,), Hessian (dim, dim)) at a point of any dimension (numpy;
+        the n-joint path)."""
     def eval(self, x: float, y: float) -> tuple[float, float, float, float, float, float]:
         """(phi, grad_x, grad_y, hess_xx, hess_xy, hess_yy) in one call (hot path)."""
     def phi(self, x: Vec) -> float: ...
@@ -32,8 +39,19 @@ def register(name: str):
     return deco
 
 
+class _Planar:
+    """Mixin of the planar shapes: the n-joint path's ``evaln`` from the 2-D ``eval``."""
+
+    dim = 2
+
+    def evaln(self, x):
+        phi, gx, gy, hxx, hxy, hyy = self.eval(float(x[0]), float(x[1]))
+        return phi, np.array((gx, gy)), np.array(((hxx, hxy), (hxy, hyy)))
+
+
+
 @register("circle")
-class Circle:
+class Circle(_Planar):
     """Circle of centre (h, k) and radius r, the paper's (86), as a signed distance.
 
     (86) writes phi = (x-h)^2 + (y-k)^2 - r^2, whose gradient has norm 2r on the surface;
@@ -77,7 +95,7 @@ class Circle:
 
 
 @register("plane")
-class Plane:
+class Plane(_Planar):
     """Straight line through ``point_m`` with unit normal ``normal`` (pointing to the free side)."""
 
     def __init__(self, point_m, normal):
@@ -104,7 +122,7 @@ class Plane:
         return (x[0] - f * self.n[0], x[1] - f * self.n[1])
 
 
-class ImplicitSurface:
+class ImplicitSurface(_Planar):
     """Base for new shapes: define ``phi`` (unit gradient on the surface) and, optionally,
     ``closest_point``; the gradient and Hessian default to central differences of phi
     (step ``fd_step_m``), accurate to ~1e-6 relative -- override them when exact forms
@@ -162,6 +180,94 @@ class Ellipse(ImplicitSurface):
         u, v = (x[0] - self.c[0]) / self.a, (x[1] - self.c[1]) / self.b
         rho = math.hypot(u, v)
         return (self.c[0] + self.a * u / rho, self.c[1] + self.b * v / rho)
+
+
+# ------------------------------------------------------------------ shapes in 3-D
+class _Spatial:
+    dim = 3
+
+    def phi(self, x) -> float:
+        return self.evaln(x)[0]
+
+    def grad(self, x) -> Vec:
+        return tuple(float(v) for v in self.evaln(x)[1])
+
+    def hess(self, x):
+        return self.evaln(x)[2]
+
+
+def _unit3(v, what: str) -> np.ndarray:
+    a = np.array(v, dtype=float)
+    nn = float(np.linalg.norm(a))
+    if a.shape != (3,) or not nn > 0.0:
+        raise ValueError(f"{what} must be a non-zero 3-vector")
+    return a / nn
+
+
+@register("plane3")
+class Plane3(_Spatial):
+    """Plane through ``point_m`` with unit normal ``normal`` (to the free side):
+    phi = n . (x - p), a signed distance; zero Hessian."""
+
+    def __init__(self, point_m, normal):
+        self.n = _unit3(normal, "normal")
+        self.p = np.array(point_m, dtype=float)
+        self._H = np.zeros((3, 3))
+
+    def evaln(self, x):
+        return float(self.n @ (np.asarray(x) - self.p)), self.n.copy(), self._H
+
+    def closest_point(self, x):
+        x = np.asarray(x, dtype=float)
+        return tuple(x - self.evaln(x)[0] * self.n)
+
+
+@register("sphere")
+class Sphere(_Spatial):
+    """Sphere of centre c and radius r: phi = s (|x - c| - r), gradient s u with u the unit
+    radial direction, Hessian s (I - u u^T)/|x - c|; s = +1 outside, -1 inside."""
+
+    def __init__(self, center_m, radius_m, side: str = "outside"):
+        self.c = np.array(center_m, dtype=float)
+        self.r = float(radius_m)
+        self.s = 1.0 if side == "outside" else -1.0
+
+    def evaln(self, x):
+        d = np.asarray(x, dtype=float) - self.c
+        rho = float(np.linalg.norm(d))
+        u = d / rho
+        s = self.s
+        return s * (rho - self.r), s * u, (s / rho) * (np.eye(3) - np.outer(u, u))
+
+    def closest_point(self, x):
+        d = np.asarray(x, dtype=float) - self.c
+        return tuple(self.c + self.r * d / np.linalg.norm(d))
+
+
+@register("cylinder")
+class Cylinder(_Spatial):
+    """Infinite circular cylinder of radius r about the axis through ``center_m`` along
+    ``axis``: with P = I - a a^T and d = P (x - c), phi = s (|d| - r), gradient s d/|d|,
+    Hessian s (P - u u^T)/|d| (u = d/|d|)."""
+
+    def __init__(self, center_m, axis, radius_m, side: str = "outside"):
+        self.c = np.array(center_m, dtype=float)
+        a = _unit3(axis, "axis")
+        self.P = np.eye(3) - np.outer(a, a)
+        self.r = float(radius_m)
+        self.s = 1.0 if side == "outside" else -1.0
+
+    def evaln(self, x):
+        d = self.P @ (np.asarray(x, dtype=float) - self.c)
+        rho = float(np.linalg.norm(d))
+        u = d / rho
+        s = self.s
+        return s * (rho - self.r), s * u, (s / rho) * (self.P - np.outer(u, u))
+
+    def closest_point(self, x):
+        x = np.asarray(x, dtype=float)
+        d = self.P @ (x - self.c)
+        return tuple(x - d + self.r * d / np.linalg.norm(d))
 
 
 def make_surface(kind: str, **params) -> Surface:

@@ -44,15 +44,17 @@ class ArcPath:
 
 
 class LinePath:
+    """Straight line from ``start`` to ``end`` (2-D or 3-D), minimum-jerk, then held."""
+
     def __init__(self, start, end, duration: float):
-        self.p0 = (float(start[0]), float(start[1]))
-        self.d = (end[0] - start[0], end[1] - start[1])
+        self.p0 = tuple(float(v) for v in start)
+        self.d = tuple(e - s for s, e in zip(start, end))
         self.T = float(duration)
 
     def __call__(self, t: float) -> tuple[Vec, Vec]:
         s, ds = min_jerk(t / self.T)
-        return ((self.p0[0] + self.d[0] * s, self.p0[1] + self.d[1] * s),
-                (self.d[0] * ds / self.T, self.d[1] * ds / self.T))
+        return (tuple(p + d * s for p, d in zip(self.p0, self.d)),
+                tuple(d * ds / self.T for d in self.d))
 
 
 def make_path(cfg):

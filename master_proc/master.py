@@ -32,6 +32,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 from common.linalg import Vec
 from common.trajectory import DesiredForce, make_path
 from common.schema import MasterCommand, SlaveFeedback
@@ -89,15 +91,19 @@ class IdealMaster:
                  elbow: str, dt: float):
         if arm.n != 2:
             raise ValueError("the master is written for 2-link arms")
-        self.arm, self.n, self.dt = arm, arm.n, dt
+        self._setup(arm, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force, dt)
+        self.dim = 2
         self.Kp, self.Kv, self.Ki = tuple(K_ph), tuple(K_vh), tuple(K_ih)
+        self.elbow = -1 if elbow == "up" else 1
+
+    def _setup(self, arm, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force, dt):
+        self.arm, self.n, self.dt = arm, arm.n, dt
         self.kFh, self.kFih, self.kFv, self.kFiv = k_Fh, k_Fih, k_Fv, k_Fiv
         if k_Fv + k_Fh <= 0.0:
             raise ValueError("master.k_Fv + human.k_Fh must be positive (normal force balance)")
         self.eta = eta
         self.fa = 1.0 - math.exp(-eta * dt)
         self.path, self.force = path, force
-        self.elbow = -1 if elbow == "up" else 1
 
     @classmethod
     def from_scenario(cls, sc):
@@ -178,10 +184,101 @@ class IdealMaster:
         return new, diag
 
     def diag_columns(self) -> list[str]:
-        n = self.n
-        return (["x_d_m_0", "x_d_m_1"] + [f"q_d_rad_{i}" for i in range(n)]
-                + [f"q_m_rad_{i}" for i in range(n)] + ["x_m_m_0", "x_m_m_1", "lambda_sd_n",
-                                                         "lambda_v_n", "dF_vd_ns", "dF_vs_ns",
-                                                         "x_sa_m_0", "x_sa_m_1", "phi_v_m"]
+        n, m = self.n, range(self.dim)
+        return ([f"x_d_m_{i}" for i in m] + [f"q_d_rad_{i}" for i in range(n)]
+                + [f"q_m_rad_{i}" for i in range(n)] + [f"x_m_m_{i}" for i in m]
+                + ["lambda_sd_n", "lambda_v_n", "dF_vd_ns", "dF_vs_ns"]
+                + [f"x_sa_m_{i}" for i in m] + ["phi_v_m"]
                 + [f"tau_h_nm_{i}" for i in range(n)]
-                + ["lambda_hat_fb_n", "jhat_fb_0", "jhat_fb_1", "x_s_fb_m_0", "x_s_fb_m_1"])
+                + ["lambda_hat_fb_n"] + [f"jhat_fb_{i}" for i in m] + [f"x_s_fb_m_{i}" for i in m])
+
+
+class MasterStateN(NamedTuple):
+    q: np.ndarray       # master joint positions [rad]
+    qd: np.ndarray      # master joint velocities over the last tick [rad/s]
+    int_e: np.ndarray   # int e_m [rad s]
+    dF_vd: float        # (36) [N s]
+    dF_vs: float        # (33) [N s]
+    x_sa: np.ndarray    # filtered slave position (27) [m]
+    q_d: np.ndarray     # the human's desired joints of the last tick (the IK's seed)
+
+
+class IdealMasterN(IdealMaster):
+    """``IdealMaster`` for n joints and a task space of dimension m (2 or 3), numpy: the
+    same tick (module docstring) with the virtual surface (26) phi_v = Jhat (x_m - x_sa) in
+    m dimensions, Jhat_v = Jhat J(q_m) (1 x n), P = Jhat_v^+ Jhat_v, Q = I - P, and
+
+        (Q K_vh + P) qd_m = Q (K_vh qd_d - K_ph e_m - K_ih int e_m) + Jhat_v^+ v_n
+
+    an n x n solve.  The human's q_d = IK(x_d) comes from ``common.ik.RedundantIK`` seeded
+    with the last q_d (null-space pull towards the rest posture, ``human.null_space_gain``),
+    qd_d = J(q_d)^+ xd_d."""
+
+    def __init__(self, arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force,
+                 dt: float, q_rest, null_space_gain: float = 0.002):
+        from common.ik import RedundantIK
+        self._setup(arm, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force, dt)
+        self.dim = arm.dim
+        self.Kp, self.Kv, self.Ki = (np.array(v, dtype=float) for v in (K_ph, K_vh, K_ih))
+        self.ik = RedundantIK(arm, q_rest, null_space_gain)
+        self._I = np.eye(arm.n)
+
+    @classmethod
+    def from_scenario(cls, sc):
+        h, m = sc.human, sc.master
+        return cls(sc.arm.build(), h.K_ph, h.K_vh, h.K_ih, h.k_Fh, h.k_Fih, m.k_Fv, m.k_Fiv,
+                   m.eta_per_s, make_path(h.path), DesiredForce(h.force), sc.run.period_s,
+                   sc.arm.rest(), h.null_space_gain)
+
+    def initial(self, q0, x_s0) -> MasterStateN:
+        q0 = np.array(q0, dtype=float)
+        z = np.zeros(self.n)
+        return MasterStateN(q0, z, z, 0.0, 0.0, np.array(x_s0, dtype=float), q0)
+
+    def output(self, st, k: int) -> MasterCommand:
+        x, J = self.arm.fkj(st.q)
+        return MasterCommand(tuple(x), tuple(J @ st.qd), self.force(k * self.dt))
+
+    def step(self, st, fb: SlaveFeedback, k: int, render: bool = True):
+        arm, dt = self.arm, self.dt
+        t = k * dt
+        x_d, xd_d = self.path(t)
+        lam_sd = self.force(t)
+        try:
+            q_d = self.ik.solve(x_d, st.q_d)
+        except ValueError:
+            q_d = st.q_d
+        qd_d = self.ik.velocity(q_d, xd_d)
+        lam_hat = fb.lambda_hat
+        jhat = np.asarray(fb.jhat, dtype=float)
+        lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
+                 - self.kFih * st.dF_vd) / (self.kFv + self.kFh) if render else 0.0
+        xm, Jm = arm.fkj(st.q)
+        jv = jhat @ Jm                                                   # Jhat_v
+        jj = float(jv @ jv)
+        e = st.q - q_d
+        r = self.Kv * qd_d - self.Kp * e - self.Ki * st.int_e
+        xs = np.asarray(fb.x_s, dtype=float)
+        if render:
+            v_n = self.eta * float(jhat @ (xs - st.x_sa))               # Jhat xd_sa
+            P = np.outer(jv, jv) / jj
+            Q = self._I - P
+            u = np.linalg.solve(Q * self.Kv + P, Q @ r + jv * (v_n / jj))
+        else:
+            u = r / self.Kv
+        qn = st.q + dt * u
+        x_sa_n = st.x_sa + self.fa * (xs - st.x_sa)
+        if render:                                                       # pin to the virtual surface
+            xn, Jn = arm.fkj(qn)
+            g = jhat @ Jn
+            qn = qn - g * (float(jhat @ (xn - x_sa_n)) / float(g @ g))
+        phi_v = float(jhat @ (xm - st.x_sa))                             # (26)
+        h = self.Kp * e + self.Kv * (u - qd_d) + self.Ki * st.int_e     # human torque (34)
+        fh = self.kFh * (lam_v - lam_sd) + self.kFih * st.dF_vd
+        tau_h = h - jv * (float(jv @ h) / jj) + jv * fh
+        gdt = dt if render else 0.0
+        new = MasterStateN(qn, (qn - st.q) / dt, st.int_e + dt * e, st.dF_vd + gdt * (lam_v - lam_sd),
+                           st.dF_vs + gdt * (lam_v - lam_hat), x_sa_n, q_d)
+        diag = (tuple(x_d) + tuple(q_d) + tuple(st.q) + tuple(xm) + (lam_sd, lam_v, st.dF_vd, st.dF_vs)
+                + tuple(st.x_sa) + (phi_v,) + tuple(tau_h) + (lam_hat,) + tuple(jhat) + tuple(xs))
+        return new, diag

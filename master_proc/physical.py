@@ -118,7 +118,7 @@ class PhysicalMaster:
             raise ValueError(f"unknown update {update!r}")
         if update == "implicit" and k_Fv <= 0.0:
             raise ValueError("master.update = 'implicit' needs master.k_Fv > 0")
-        self.arm, self.n, self.dt, self.kind = arm, arm.n, dt, kind
+        self.arm, self.n, self.dt, self.kind, self.dim = arm, arm.n, dt, kind, 2
         self.Kp, self.Kv, self.Ki = tuple(K_ph), tuple(K_vh), tuple(K_ih)
         self.kFh, self.kFih, self.kFv, self.kFiv = k_Fh, k_Fih, k_Fv, k_Fiv
         self.eta = eta
@@ -301,6 +301,9 @@ class PhysicalMaster:
 
 def make_master(sc):
     """The master of a scenario by ``master.kind``."""
+    if not sc.is_paper_arm:
+        from .master import IdealMasterN
+        return IdealMasterN.from_scenario(sc)
     if sc.master.kind == "ideal":
         return IdealMaster.from_scenario(sc)
     return PhysicalMaster.from_scenario(sc)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from common.initial import initial_conditions
 from common.nodes import InputSpec, Node, clamp_torque
 
-from .plant import ContactPlant
+from .plant import make_plant
 
 
 class PlantNode(Node):
@@ -21,7 +21,7 @@ class PlantNode(Node):
     outputs = ("joint_state",)
 
     def __init__(self, sc):
-        self.sc, self.p = sc, ContactPlant.from_scenario(sc)
+        self.sc, self.p = sc, make_plant(sc)
         ic = initial_conditions(sc)
         self.state = self.p.initial(ic.q0)
         self.inputs = (InputSpec("joint_command", sc.links.slave_to_plant, tuple(ic.joint_command), 1),)

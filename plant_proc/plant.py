@@ -28,6 +28,8 @@ import math
 from math import cos, sin
 from typing import NamedTuple
 
+import numpy as np
+
 from common.linalg import Vec
 
 
@@ -52,11 +54,16 @@ class ContactPlant:
                  release_threshold: float = 0.0):
         if arm.n != 2:
             raise ValueError("the plant's hot path is written for 2-link arms")
-        self.arm, self.surf = arm, surface
-        self.n = arm.n
+        self._setup(arm, surface, dt, substeps, alpha, beta, project, encoder_counts_per_rev,
+                    release_threshold)
         self._t2 = arm.terms2
         self._k2 = arm.k2
         self._sev = surface.eval
+
+    def _setup(self, arm, surface, dt, substeps, alpha, beta, project, encoder_counts_per_rev,
+               release_threshold):
+        self.arm, self.surf = arm, surface
+        self.n, self.dim = arm.n, arm.dim
         self.dt = float(dt)
         self.m = int(substeps)
         self.h = self.dt / self.m
@@ -210,3 +217,120 @@ class ContactPlant:
         w1 = (H00 * j1 - H01 * j0) / det
         mu = (j0 * v0 + j1 * v1) / (j0 * w0 + j1 * w1)
         return q0, q1, v0 - w0 * mu, v1 - w1 * mu
+
+
+class ContactPlantN(ContactPlant):
+    """``ContactPlant`` for n joints and a task space of dimension m (2 or 3), numpy.
+
+    The same model, integrator and contact logic as the 2-link plant (module docstring),
+    written with the arm's ``dyn`` (H, N, x, J, Jdot qd) and the surface's ``evaln``
+    (phi, grad phi, Hess phi):
+
+        J_phi = n^T J,   phidd = J_phi qdd + n^T Jdot qd + xd^T Hess(phi) xd
+        lambda = -(J_phi H^-1 J_phi^T)^-1 [J_phi H^-1 (tau - N) + n^T Jdot qd
+                                           + xd^T Hess(phi) xd + 2 a phid + b^2 phi]
+    """
+
+    def __init__(self, arm, surface, dt: float, substeps: int = 2, alpha: float = 0.0,
+                 beta: float = 0.0, project: bool = True, encoder_counts_per_rev: int = 0,
+                 release_threshold: float = 0.0):
+        self._setup(arm, surface, dt, substeps, alpha, beta, project, encoder_counts_per_rev,
+                    release_threshold)
+
+    def initial(self, q0) -> PlantState:
+        x = self.arm.fk(q0)
+        return PlantState(np.array(q0, dtype=float), np.zeros(self.n), abs(self.surf.phi(x)) < 1e-6)
+
+    def measure(self, st: PlantState):
+        if not self.q_lsb:
+            return tuple(float(v) for v in st.q)
+        lsb = self.q_lsb
+        return tuple(round(float(qi) / lsb) * lsb for qi in st.q)
+
+    def _accel_n(self, q, v, tau, contact):
+        """(qdd, lambda, (x, phi, grad, phid)) at (q, v) under tau."""
+        H, N, x, J, jdq = self.arm.dyn(q, v)
+        if not contact:
+            return np.linalg.solve(H, tau - N), 0.0, None
+        phi, g, Hs = self.surf.evaln(x)
+        jphi = g @ J
+        xd = J @ v
+        W = np.linalg.solve(H, np.column_stack((tau - N, jphi)))
+        a, w = W[:, 0], W[:, 1]
+        phid = float(jphi @ v)
+        lam = -(float(jphi @ a) + float(g @ jdq) + float(xd @ Hs @ xd) + self.a2 * phid
+                + self.b2 * phi) / float(jphi @ w)
+        return a + w * lam, lam, (x, phi, g, phid)
+
+    def constrained_accel(self, q, qd, tau, contact: bool = True):
+        a, lam, _ = self._accel_n(np.asarray(q, float), np.asarray(qd, float),
+                                  np.asarray(tau, float), contact)
+        return tuple(a), lam
+
+    def step(self, st: PlantState, tau):
+        q, v, contact = st
+        tau = np.asarray(tau, dtype=float)
+        lam_start, ev0 = 0.0, None
+        acc = self._accel_n
+        h = self.h
+        h2, h6 = 0.5 * h, h / 6.0
+        for i in range(self.m):
+            if contact:
+                a, lam, ev = acc(q, v, tau, True)
+                if i == 0:
+                    ev0 = ev
+                if self.project and (abs(ev[1]) > PROJECT_TOL_M or abs(ev[3]) > PROJECT_TOL_M_S):
+                    q, v = self._project_n(q, v, 1)
+                    a, lam, ev = acc(q, v, tau, True)
+                if lam < -self.release:
+                    contact, lam = False, 0.0
+                    a, _, _ = acc(q, v, tau, False)
+                if i == 0:
+                    lam_start = lam
+            else:
+                a, _, _ = acc(q, v, tau, False)
+            b, _, _ = acc(q + h2 * v, v + h2 * a, tau, contact)
+            u = v + h2 * a
+            c, _, _ = acc(q + h2 * u, v + h2 * b, tau, contact)
+            w = v + h2 * b
+            d, _, _ = acc(q + h * w, v + h * c, tau, contact)
+            z = v + h * c
+            q = q + h6 * (v + 2.0 * u + 2.0 * w + z)
+            v = v + h6 * (a + 2.0 * b + 2.0 * c + d)
+            if not contact and self.surf.phi(self.arm.fk(q)) < 0.0:
+                q, v = self._project_n(q, v, 3)
+                contact = True
+        if ev0 is None:
+            x0 = np.array(self.arm.fk(st.q))
+            phi0, g0, _ = self.surf.evaln(x0)
+        else:
+            x0, phi0, g0, _ = ev0
+        truth = (tuple(st.q) + tuple(st.qd) + tuple(x0) + (lam_start, phi0, 1.0 if st.contact else 0.0)
+                 + tuple(g0))
+        return PlantState(q, v, contact), truth
+
+    def truth_columns(self) -> list[str]:
+        n, m = self.n, range(self.dim)
+        return ([f"q_s_rad_{i}" for i in range(n)] + [f"qd_s_rad_s_{i}" for i in range(n)]
+                + [f"x_s_m_{i}" for i in m] + ["lambda_s_n", "phi_m", "contact"]
+                + [f"n_true_{i}" for i in m])
+
+    def _project_n(self, q, v, newton: int):
+        """Newton steps on phi(q) = 0 (minimum norm), then the mass-weighted removal of the
+        normal velocity (as ``ContactPlant._project``)."""
+        for _ in range(newton):
+            x, J = self.arm.fkj(q)
+            phi, g, _ = self.surf.evaln(x)
+            jphi = g @ J
+            q = q - jphi * (phi / float(jphi @ jphi))
+        H, _, x, J, _ = self.arm.dyn(q, v)
+        jphi = self.surf.evaln(x)[1] @ J
+        w = np.linalg.solve(H, jphi)
+        return q, v - w * (float(jphi @ v) / float(jphi @ w))
+
+
+def make_plant(sc):
+    """The plant of a scenario: the 2-link fast path for the paper arm."""
+    if sc.is_paper_arm:
+        return ContactPlant.from_scenario(sc)
+    return ContactPlantN.from_scenario(sc)

@@ -22,11 +22,13 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 from common.linalg import Vec
 from common.schema import MasterCommand, SlaveFeedback
 
-from .estimator import GradientEstimator
-from .observer import GPIObserver, ObserverState
+from .estimator import GradientEstimator, GradientEstimatorN
+from .observer import GPIObserver, GPIObserverN, ObserverState, force_estimate_n
 
 
 class SlaveState(NamedTuple):
@@ -43,7 +45,7 @@ class SlaveController:
         if arm.n != 2:
             raise ValueError("the slave controller is written for 2-link arms")
         self.arm = arm
-        self.n = arm.n
+        self.n, self.dim = arm.n, 2
         self.obs = GPIObserver(arm, lambdas, dt)
         self.est = GradientEstimator(gamma, epsilon, dt)
         self.Kp, self.Kv, self.Ki = tuple(K_ps), tuple(K_vs), tuple(K_is)
@@ -53,10 +55,7 @@ class SlaveController:
 
     @classmethod
     def from_scenario(cls, sc):
-        s = sc.slave
-        c = s.controller
-        return cls(sc.arm.build(), s.observer.lambdas(), s.estimator.gamma, s.estimator.epsilon_n,
-                   c.K_ps, c.K_vs, c.K_is, c.k_Fis, c.elbow, sc.run.period_s)
+        return cls(*_common_args(sc), sc.slave.controller.elbow, sc.run.period_s)
 
     def initial(self, q0: Vec, jhat0: Vec) -> SlaveState:
         n = self.n
@@ -118,14 +117,105 @@ class SlaveController:
         return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tau, fb, diag
 
     def diag_columns(self) -> list[str]:
-        n, p = self.n, self.obs.p
+        n, p, m = self.n, self.obs.p, range(self.dim)
         cols = [f"q_meas_rad_{i}" for i in range(n)] + [f"qhat_rad_{i}" for i in range(n)]
         cols += [f"q2hat_rad_s_{i}" for i in range(n)]
         for j in range(p):
             cols += [f"zhat{j + 1}_{i}" for i in range(n)]
-        cols += ["lambda_hat_n", "f_hat_n_0", "f_hat_n_1", "jhat_0", "jhat_1"]
+        cols += ["lambda_hat_n"] + [f"f_hat_n_{i}" for i in m] + [f"jhat_{i}" for i in m]
         cols += [f"tau_s_nm_{i}" for i in range(n)] + [f"q_sd_rad_{i}" for i in range(n)]
         cols += [f"e_s_rad_{i}" for i in range(n)]
-        cols += ["dFbar_s_ns", "x_m_cmd_m_0", "x_m_cmd_m_1", "xd_m_cmd_m_s_0", "xd_m_cmd_m_s_1",
-                 "lambda_sd_cmd_n", "ik_failures"]
+        cols += (["dFbar_s_ns"] + [f"x_m_cmd_m_{i}" for i in m] + [f"xd_m_cmd_m_s_{i}" for i in m]
+                 + ["lambda_sd_cmd_n", "ik_failures"])
         return cols
+
+
+class SlaveControllerN(SlaveController):
+    """The slave controller for n joints and a task space of dimension m (2 or 3), numpy.
+
+    The same tick as ``SlaveController`` (module docstring) with the n-joint forms
+    (docs/model.md, "n joints"):
+
+    * (18)  f = (J J^T)^-1 J H zhat_1 (least squares; J^-T H zhat_1 for a square J)
+    * (21)  Jhat_s = Jhat J (1 x n), Jhat_s^+ = Jhat_s^T / |Jhat_s|^2, Qhat_s = I - Jhat_s^+ Jhat_s
+    * (22)  q_sd = IK(x_m) by ``common.ik.RedundantIK`` from the last q_sd (null-space pull
+            towards the rest posture), qd_sd = J(q_sd)^+ xd_m (minimum norm)
+    * (23)  tau = -K_ps e_s - K_vs (q2hat - qd_sd) - Qhat_s K_is int e_s - Jhat_s^T lambda_sd
+            + Jhat_s^+ k_Fis dFbar_s  (+ g(q) with ``gravity_compensation``)
+    """
+
+    def __init__(self, arm, lambdas, gamma, epsilon, K_ps, K_vs, K_is, k_Fis, dt: float,
+                 q_rest, null_space_gain: float = 0.002, gravity_compensation: bool = False):
+        from common.ik import RedundantIK
+        self.arm = arm
+        self.n, self.dim = arm.n, arm.dim
+        self.obs = GPIObserverN(arm, lambdas, dt)
+        self.est = GradientEstimatorN(gamma, epsilon, dt)
+        self.Kp, self.Kv, self.Ki = (np.array(v, dtype=float) for v in (K_ps, K_vs, K_is))
+        self.kF = float(k_Fis)
+        self.ik = RedundantIK(arm, q_rest, null_space_gain)
+        self.gcomp = bool(gravity_compensation)
+        self.dt = dt
+
+    @classmethod
+    def from_scenario(cls, sc):
+        c = sc.slave.controller
+        return cls(*_common_args(sc), sc.run.period_s, sc.arm.rest(), c.null_space_gain,
+                   c.gravity_compensation)
+
+    def initial(self, q0, jhat0) -> SlaveState:
+        q0 = np.array(q0, dtype=float)
+        return SlaveState(self.obs.initial(q0), np.array(jhat0, dtype=float), np.zeros(self.n),
+                          0.0, q0, 0)
+
+    def initial_feedback(self, q0, jhat0) -> SlaveFeedback:
+        m = self.dim
+        return SlaveFeedback(0.0, tuple(jhat0), self.arm.fk(q0), (0.0,) * m)
+
+    def step(self, st: SlaveState, q, cmd: MasterCommand):
+        """One tick; returns (state', tau, feedback, diagnostics row)."""
+        dt = self.dt
+        obs = st.obs
+        q = np.asarray(q, dtype=float)
+        H, N, xs, J, _ = self.arm.dyn(q, obs.q2hat)
+        lam_hat, f = force_estimate_n(J, H, obs.z[0])                      # (18)
+        js = st.jhat @ J                                                   # (21)
+        jp = js / float(js @ js)
+        q_sd, fails = st.q_sd, st.ik_failures
+        try:
+            q_sd = self.ik.solve(cmd.x_m, q_sd)                            # (22)
+        except ValueError:
+            fails += 1
+        qd_sd = self.ik.velocity(q_sd, cmd.xd_m)
+        e = q - q_sd
+        i = self.Ki * st.int_e
+        lam_sd = cmd.lambda_sd
+        tau = (-self.Kp * e - self.Kv * (obs.q2hat - qd_sd) - (i - jp * float(js @ i))
+               - js * lam_sd + jp * (self.kF * st.dFbar))                   # (23)
+        if self.gcomp:
+            tau = tau + self.arm.gravity(q)
+        int_e = st.int_e + dt * e
+        dFbar = st.dFbar + dt * (lam_hat - lam_sd)                         # (24)-(25)
+        jhat = self.est.step(st.jhat, f, lam_hat)                          # (19)
+        obs_new = self.obs.step(obs, q, tau, H, N)                         # (13)-(17)
+        xd_s = J @ obs.q2hat
+        fb = SlaveFeedback(lam_hat, tuple(st.jhat), tuple(xs), tuple(xd_s))
+        diag = (tuple(q) + tuple(obs.qhat) + tuple(obs.q2hat) + sum((tuple(z) for z in obs.z), ())
+                + (lam_hat,) + tuple(f) + tuple(st.jhat) + tuple(tau) + tuple(q_sd) + tuple(e)
+                + (st.dFbar,) + tuple(cmd.x_m) + tuple(cmd.xd_m) + (lam_sd, float(fails)))
+        return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tuple(tau), fb, diag
+
+
+def _common_args(sc):
+    """(arm, lambdas, gamma, epsilon, K_ps, K_vs, K_is, k_Fis) of a scenario."""
+    s = sc.slave
+    c = s.controller
+    return (sc.arm.build(), s.observer.lambdas(), s.estimator.gamma, s.estimator.epsilon_n,
+            c.K_ps, c.K_vs, c.K_is, c.k_Fis)
+
+
+def make_slave_controller(sc):
+    """The slave controller of a scenario: the 2-link fast path for the paper arm."""
+    if sc.is_paper_arm:
+        return SlaveController.from_scenario(sc)
+    return SlaveControllerN.from_scenario(sc)

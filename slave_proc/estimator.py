@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from common.linalg import Vec
 
 
@@ -31,3 +33,26 @@ class GradientEstimator:
         a1 = 2.0 * math.atan(math.tan(0.5 * alpha) * math.exp(-c * self.dt))
         ca, sa = math.cos(a1), math.sin(a1)
         return (ca * fx - sa * fy, sa * fx + ca * fy)
+
+
+class GradientEstimatorN:
+    """(19)-(20) in a task space of any dimension (numpy): Jhat turns towards u = f/|f|
+    in the plane of (u, Jhat), with the same closed form as ``GradientEstimator``
+    (tan(alpha_1/2) = tan(alpha_0/2) exp(-c dt), alpha the angle from u to Jhat), so the
+    step never overshoots and ||Jhat|| = 1 to rounding.  In 2-D this is the same map."""
+
+    def __init__(self, gamma: float, epsilon: float, dt: float):
+        self.gamma, self.eps, self.dt = gamma, epsilon, dt
+
+    def step(self, jhat, f, lam_hat: float):
+        if lam_hat <= 0.0:
+            return jhat
+        c = self.gamma * lam_hat / (lam_hat + self.eps)
+        u = np.asarray(f, dtype=float) / lam_hat
+        ca = float(u @ jhat)
+        perp = jhat - ca * u
+        sa = float(np.sqrt(perp @ perp))
+        if sa == 0.0:                 # aligned (nothing to turn) or exactly opposite (no plane)
+            return u if ca > 0.0 else jhat
+        a1 = 2.0 * math.atan(math.tan(0.5 * math.atan2(sa, ca)) * math.exp(-c * self.dt))
+        return math.cos(a1) * u + (math.sin(a1) / sa) * perp

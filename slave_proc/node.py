@@ -22,7 +22,7 @@ from common.initial import initial_conditions
 from common.nodes import InputSpec, Node, clamp_torque
 from common.schema import MasterCommand
 
-from .controller import SlaveController
+from .controller import make_slave_controller
 
 
 class SlaveNode(Node):
@@ -30,7 +30,8 @@ class SlaveNode(Node):
     outputs = ("joint_command", "slave_feedback")
 
     def __init__(self, sc):
-        self.sc, self.c = sc, SlaveController.from_scenario(sc)
+        self.sc, self.c = sc, make_slave_controller(sc)
+        self.n = sc.n
         ic = initial_conditions(sc)
         self.state = self.c.initial(ic.q0, ic.jhat0)
         L = sc.links
@@ -58,7 +59,7 @@ class SlaveNode(Node):
         q = inputs["joint_state"]
         age_m, age_q = ages["master_command"], ages["joint_state"]
         no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
-        braked = q[2] > 0.5
+        braked = q[self.n] > 0.5
         # anti-windup: while the plant reports its brake, the joint state is stale or the
         # protective stop is latched, nothing the controller computes can act on the arm:
         # observer, estimator and integrators are held in their last state (no step), the
@@ -75,19 +76,18 @@ class SlaveNode(Node):
         self.frozen_since = -1
         if sf.slave_master_timeout_ticks and age_m >= sf.slave_master_timeout_ticks:
             if self.hold is None:             # hold the slave's pose, ramp the force to zero
-                self.hold = (self.c.arm.fk(q[:2]), mc.lambda_sd, k)
+                self.hold = (self.c.arm.fk(q[:self.n]), mc.lambda_sd, k)
             x_h, f0, k0 = self.hold
             r = max(0.0, 1.0 - (k - k0) * self.dt / sf.slave_force_ramp_s)
-            mc = MasterCommand(x_h, (0.0, 0.0), f0 * r)
+            mc = MasterCommand(x_h, (0.0,) * len(x_h), f0 * r)
         else:
             self.hold = None
-        self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]), mc)
+        self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]) if self.n == 2 else q[:self.n], mc)
         if not self.stopped:
-            w0, w1 = self.state.obs.q2hat
             vmax = sf.speed_max_rad_s
             if fb.lambda_hat > sf.contact_force_max_n:
                 self.stopped = f"contact force estimate {fb.lambda_hat:.1f} N > {sf.contact_force_max_n:g} N"
-            elif not (-vmax <= w0 <= vmax and -vmax <= w1 <= vmax):
+            elif not all(-vmax <= w <= vmax for w in self.state.obs.q2hat):
                 self.stopped = f"joint speed estimate above {vmax:g} rad/s"
         tau = clamp_torque(tau, sf.tau_max_nm)
         fbv = fb.values()

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
+
 from common.linalg import Vec, solve
 
 
@@ -81,3 +83,40 @@ def force_estimate(J, H, z1) -> tuple[float, Vec]:
     hz = tuple(sum(h * z for h, z in zip(row, z1)) for row in H)
     f = solve(tuple(zip(*J)), hz)
     return (f[0] * f[0] + f[1] * f[1]) ** 0.5, f
+
+
+class GPIObserverN:
+    """(13)-(17) for n joints, the same discretisation as ``GPIObserver`` on numpy vectors
+    (every gain acts per joint: lambda_i I_n).  State: ``ObserverState`` of arrays."""
+
+    def __init__(self, arm, lambdas: tuple[float, ...], dt: float):
+        self.arm = arm
+        self.lam = tuple(float(v) for v in lambdas)
+        self.p = len(lambdas) - 2
+        self.dt = dt
+
+    def initial(self, q0) -> ObserverState:
+        n = len(q0)
+        return ObserverState(np.array(q0, dtype=float), np.zeros(n),
+                             tuple(np.zeros(n) for _ in range(self.p)))
+
+    def step(self, st: ObserverState, q, tau, H=None, N=None) -> ObserverState:
+        """One tick; ``H = H(q)``, ``N = N(q, q2hat)`` (computed here when not given)."""
+        if H is None:
+            H, N = self.arm.dyn(q, st.q2hat)[:2]
+        dt, lam, p = self.dt, self.lam, self.p
+        acc = np.linalg.solve(H, np.asarray(tau, dtype=float) - N)          # H^-1 (tau - N)
+        e = np.asarray(q, dtype=float) - st.qhat
+        qhat = st.qhat + dt * (st.q2hat + lam[p + 1] * e)                    # (13)
+        q2hat = st.q2hat + dt * (acc + st.z[0] + lam[p] * e)                 # (14)
+        z = st.z
+        znew = [z[i] + dt * (z[i + 1] + lam[p - 1 - i] * e) for i in range(p - 1)]   # (15)-(16)
+        znew.append(z[p - 1] + dt * lam[0] * e)                              # (17)
+        return ObserverState(qhat, q2hat, tuple(znew))
+
+
+def force_estimate_n(J, H, z1):
+    """(18) for n joints: the least-squares Cartesian force with J^T f = H zhat_1,
+    f = (J J^T)^-1 J H zhat_1 (J^-T H zhat_1 when J is square), and lambda_hat = ||f||."""
+    f = np.linalg.solve(J @ J.T, J @ (H @ z1))
+    return float(np.sqrt(f @ f)), f

@@ -252,13 +252,15 @@ def test_non_unit_initial_gradient_is_rejected(paper_dict):
     assert_names_key(msg, "slave.estimator.initial_gradient")
 
 
-def test_three_link_arm_is_rejected(paper_dict):
+def test_three_link_arm_needs_a_gain_per_joint(paper_dict):
+    """A 3-link arm is valid since issue 13 (the n-joint path), but the paper's 2-entry
+    gains are not."""
     d = copy.deepcopy(paper_dict)
     d["arm"].update(lengths_m=[0.3, 0.3, 0.2], masses_kg=[3.0, 1.0, 0.5],
                     com_fractions=[0.5, 0.5, 0.5], friction_nms=[1.2, 1.2, 1.2])
     msg = rejects(dump_toml(d))
-    assert_names_key(msg, "arm.lengths_m")
-    assert "2 links" in msg
+    assert_names_key(msg, "slave.controller.K_ps")
+    assert "needs 3 entries" in msg
 
 
 def test_master_arm_with_other_joint_count_is_rejected(paper_dict):
