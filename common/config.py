@@ -110,7 +110,7 @@ class Arm(_S, kw_only=True):
         for k in ("friction_nms", "rest_rad"):
             v = getattr(self, k)
             _need(v is None or len(v) == n, k,
-                  f"needs {n} entries (one per moving joint of the model), got {len(v)}")
+                  f"needs {n} entries (one per moving joint of the model), got {len(v or ())}")
 
     @property
     def n(self) -> int:

@@ -81,6 +81,8 @@ def main(node_class, argv=None) -> int:
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     try:
         sc = config.load(args.scenario)
+        from .schema import check_wire
+        check_wire(sc)
         if args.ticks:
             sc = config.with_ticks(sc, args.ticks)
     except config.ScenarioError as e:

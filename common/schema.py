@@ -112,6 +112,19 @@ GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_
 TYPES = {t.code: t for t in (JOINT_STATE, JOINT_COMMAND, MASTER_COMMAND, SLAVE_FEEDBACK, GROUND_TRUTH)}
 
 
+def check_wire(sc) -> None:
+    """Raise ``ScenarioError`` when a scenario's messages do not fit this wire format: the
+    payloads above (and the CAN frames of docs/can.md) carry 2 joints and a planar task
+    space, so the three-process path runs the 2-link planar arm only; every other arm runs
+    in-process (``teleop sim``)."""
+    if not sc.is_paper_arm:
+        from .config import ScenarioError
+        raise ScenarioError(
+            f"arm: the three-process path carries 2 joints and a 2-D task space (schema "
+            f"version {SCHEMA_VERSION}); this arm has {sc.n} joints and a {sc.arm.dim}-D task "
+            "space: run it in-process with `teleop sim`")
+
+
 class Decoded(NamedTuple):
     tick: int
     seq: int

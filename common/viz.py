@@ -90,6 +90,8 @@ class RerunLogger:
 
     def _scene(self, a, ticks, t):
         rr = self.rr
+        if self.sc is not None and not self.sc.is_paper_arm:
+            return            # the 2-D scene draws the 2-link planar arm; others: time series only
         if not self._static_done and self.sc is not None and self.process in ("plant", "reference"):
             surf = self.sc.surface
             if surf.kind == "circle":

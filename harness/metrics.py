@@ -24,6 +24,10 @@ def _max(v):
 
 def grad_angle_deg(a) -> np.ndarray:
     j0, j1, n0, n1 = a["jhat_0"], a["jhat_1"], a["n_true_0"], a["n_true_1"]
+    if "jhat_2" in a:             # a spatial task space: |j x n| and j . n in 3-D
+        j2, n2 = a["jhat_2"], a["n_true_2"]
+        cross = np.sqrt((j1 * n2 - j2 * n1) ** 2 + (j2 * n0 - j0 * n2) ** 2 + (j0 * n1 - j1 * n0) ** 2)
+        return np.degrees(np.arctan2(cross, j0 * n0 + j1 * n1 + j2 * n2))
     return np.degrees(np.arctan2(np.abs(j0 * n1 - j1 * n0), j0 * n0 + j1 * n1))
 
 
@@ -46,6 +50,8 @@ def compute(a: dict, period_s: float, settle_s: float = 1.0) -> dict:
     t = a["t_s"]
     m = t >= settle_s - 1e-12
     pos = np.hypot(a["x_s_m_0"] - a["x_m_m_0"], a["x_s_m_1"] - a["x_m_m_1"]) * 1e3
+    if "x_s_m_2" in a:            # a spatial task space
+        pos = np.hypot(pos, (a["x_s_m_2"] - a["x_m_m_2"]) * 1e3)
     ferr = np.abs(a["lambda_s_n"] - a["lambda_sd_n"])
     fest = np.abs(a["lambda_hat_n"] - a["lambda_s_n"])
     transp = np.abs(a["lambda_v_n"] - a["lambda_s_n"])

@@ -92,6 +92,9 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     delays, emulated channel, latest-value semantics) as the multi-process runtime."""
     if ticks is not None:
         sc = config.with_ticks(sc, ticks)
+    if joint_io != "zenoh":          # the CAN frames carry 2 joints
+        from common.schema import check_wire
+        check_wire(sc)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))

@@ -1,0 +1,329 @@
+"""Tests of the n-joint path (issue 13): URDF arms through Pinocchio, surfaces in 3-D, and
+the n-joint observer, estimator, slave law, plant and master.
+
+References: the hand-written planar model (``common.arm.PlanarArm``) against a URDF of the
+same arm, central finite differences for the surfaces, single ticks against values worked
+out by hand on a stub arm with constant H, N and J, and the 2-link fast path for the
+n-joint forms (which must reduce to it).
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from common import config
+from common.arm import PlanarArm
+from common.pinarm import PinArm, load_urdf_arm, model_from_urdf
+from common.schema import MasterCommand, check_wire
+from common.surface import make_surface
+from conftest import PAPER, SCENARIOS
+from plant_proc.plant import ContactPlant, ContactPlantN
+from slave_proc.controller import SlaveControllerN
+from slave_proc.estimator import GradientEstimator, GradientEstimatorN
+from slave_proc.observer import GPIObserver, GPIObserverN
+
+PAPER_L, PAPER_M = (0.38, 0.38), (3.9473, 0.6232)
+G0 = 9.81
+
+
+def planar_urdf(lengths, masses, com_fractions, inertias) -> str:
+    """URDF text of a planar chain of revolute z joints, link a along its x axis."""
+    parts = ['<robot name="planar"><link name="base"/>']
+    parent, offset = "base", 0.0
+    for a, (l, m, f, I) in enumerate(zip(lengths, masses, com_fractions, inertias)):
+        parts.append(
+            f'<joint name="j{a}" type="revolute"><parent link="{parent}"/><child link="l{a}"/>'
+            f'<origin xyz="{offset!r} 0 0"/><axis xyz="0 0 1"/>'
+            '<limit effort="100" velocity="10" lower="-10" upper="10"/></joint>'
+            f'<link name="l{a}"><inertial><origin xyz="{f * l!r} 0 0"/><mass value="{m!r}"/>'
+            f'<inertia ixx="0.001" iyy="{I!r}" izz="{I!r}" ixy="0" ixz="0" iyz="0"/></inertial></link>')
+        parent, offset = f"l{a}", l
+    parts.append(f'<joint name="tip_joint" type="fixed"><parent link="{parent}"/><child link="tip"/>'
+                 f'<origin xyz="{offset!r} 0 0"/></joint><link name="tip"/></robot>')
+    return "".join(parts)
+
+
+def urdf_twin(arm: PlanarArm) -> PinArm:
+    xml = planar_urdf(arm.l, arm.m, [c / l for c, l in zip(arm.c, arm.l)], arm.I)
+    return PinArm(model_from_urdf(xml=xml), "tip", friction=arm.d, gravity_vector=(0.0, -arm.g0, 0.0))
+
+
+# --------------------------------------------------------------------------- Pinocchio arms
+@pytest.mark.parametrize("arm", [PlanarArm(PAPER_L, PAPER_M, friction=(1.2, 1.2), gravity=G0),
+                                 PlanarArm((0.3, 0.25, 0.2), (3.0, 1.5, 1.0), (0.4, 0.5, 0.6),
+                                           (0.02, 0.01, 0.004), (1.2, 0.7, 0.3), G0)],
+                         ids=["paper2link", "planar3"])
+def test_urdf_arm_equals_the_hand_written_model(arm):
+    """H, N = C qd + D qd + g, x, J and Jdot qd of the URDF (Pinocchio) equal the planar
+    model's to 1e-12 at random states."""
+    twin = urdf_twin(arm)
+    assert twin.n == arm.n
+    rng = np.random.default_rng(13)
+    for _ in range(20):
+        q = tuple(rng.uniform(-math.pi, math.pi, arm.n))
+        qd = tuple(rng.uniform(-3.0, 3.0, arm.n))
+        H, N, x, J, jdq = (np.array(v) for v in arm.terms(q, qd))
+        Hp, Np, xp, Jp, jdqp = twin.dyn(q, qd)
+        np.testing.assert_allclose(Hp, H, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Np, N, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(xp[:2], x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Jp[:2], J, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(jdqp[:2], jdq, rtol=0, atol=1e-12)
+        assert abs(xp[2]) < 1e-15 and np.abs(Jp[2]).max() < 1e-15      # stays in its plane
+
+
+def test_panda_from_example_robot_data():
+    arm = load_urdf_arm(model="panda", tip_frame="panda_hand_tcp",
+                        locked=("panda_finger_joint1", "panda_finger_joint2"), gravity=G0)
+    assert arm.n == 7 and arm.dim == 3
+    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
+    H, N, x, J, _ = arm.dyn(q, np.zeros(7))
+    np.testing.assert_allclose(H, H.T, atol=1e-14)
+    assert np.linalg.eigvalsh(H).min() > 0
+    np.testing.assert_allclose(N, arm.gravity(q), atol=1e-12)     # at rest N = g(q)
+    h = 1e-6                                                        # J against central differences
+    fd = np.column_stack([(np.array(arm.fk(q + h * e)) - np.array(arm.fk(q - h * e))) / (2 * h)
+                          for e in np.eye(7)])
+    np.testing.assert_allclose(J, fd, atol=1e-8)
+
+
+def test_tip_offset_moves_the_tip_point_and_its_jacobian():
+    arm = PlanarArm(PAPER_L, PAPER_M)
+    xml = planar_urdf(arm.l, arm.m, (0.5, 0.5), arm.I)
+    base = PinArm(model_from_urdf(xml=xml), "tip")
+    off = PinArm(model_from_urdf(xml=xml), "tip", tip_offset=(0.05, 0.02, 0.0))
+    q, qd = np.array([0.3, -0.7]), np.array([1.1, -0.4])
+    th = q.sum()
+    x0 = base.fk(q)
+    want = np.array(x0) + np.array([0.05 * math.cos(th) - 0.02 * math.sin(th),
+                                    0.05 * math.sin(th) + 0.02 * math.cos(th), 0.0])
+    np.testing.assert_allclose(off.fk(q), want, atol=1e-14)
+    _, _, _, J, jdq = off.dyn(q, qd)
+    h = 1e-6
+    for i, e in enumerate(np.eye(2)):
+        fd = (np.array(off.fk(q + h * e)) - np.array(off.fk(q - h * e))) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd, atol=1e-8)
+    # Jdot qd = d/dt (J qd) along q + t qd at fixed qd
+    fd = (off.fkj(q + h * qd)[1] @ qd - off.fkj(q - h * qd)[1] @ qd) / (2 * h)
+    np.testing.assert_allclose(jdq, fd, atol=1e-7)
+
+
+# --------------------------------------------------------------------------- surfaces
+SHAPES = [("plane3", dict(point_m=(0.5, 0.0, 0.35), normal=(0.2, -0.1, 1.0)), (0.4, 0.1, 0.37)),
+          ("sphere", dict(center_m=(0.4, 0.1, 0.2), radius_m=0.15), (0.5, 0.2, 0.3)),
+          ("sphere", dict(center_m=(0.4, 0.1, 0.2), radius_m=0.15, side="inside"), (0.45, 0.12, 0.25)),
+          ("cylinder", dict(center_m=(0.4, 0.0, 0.3), axis=(0.0, 1.0, 0.3), radius_m=0.1), (0.52, 0.1, 0.33)),
+          ("circle", dict(center_m=(0.4, 0.0), radius_m=0.1), (0.33, 0.05)),
+          ("ellipse", dict(center_m=(0.4, 0.0), semi_axes_m=(0.12, 0.08)), (0.33, 0.06))]
+
+
+@pytest.mark.parametrize("kind,params,x", SHAPES, ids=[s[0] + str(i) for i, s in enumerate(SHAPES)])
+def test_surface_gradient_and_hessian_match_finite_differences(kind, params, x):
+    s = make_surface(kind, **params)
+    x = np.array(x)
+    phi, g, Hs = s.evaln(x)
+    h = 1e-5
+    E = np.eye(len(x))
+    fd_g = np.array([(s.evaln(x + h * e)[0] - s.evaln(x - h * e)[0]) / (2 * h) for e in E])
+    fd_H = np.column_stack([(s.evaln(x + h * e)[1] - s.evaln(x - h * e)[1]) / (2 * h) for e in E])
+    tol = 1e-4 if kind == "ellipse" else 1e-8          # the ellipse's own derivatives are differences
+    np.testing.assert_allclose(g, fd_g, atol=tol)
+    np.testing.assert_allclose(Hs, fd_H, atol=1e-3 if kind == "ellipse" else 1e-5)
+    assert phi == pytest.approx(s.phi(tuple(x)), abs=1e-15)
+    if kind != "ellipse":
+        p = np.array(s.closest_point(tuple(x)))
+        assert abs(s.evaln(p)[0]) < 1e-12                                     # on the surface
+        assert np.linalg.norm(s.evaln(p)[1]) == pytest.approx(1.0, abs=1e-12)  # unit gradient
+
+
+# --------------------------------------------------------------------------- configuration
+@pytest.fixture
+def panda_dict():
+    return config.to_dict(config.load(SCENARIOS / "panda_plane.toml"))
+
+
+def rejects(d) -> str:
+    with pytest.raises((msgspec.ValidationError, ValueError)) as e:
+        msgspec.convert(d, type=config.Scenario)
+    return str(e.value)
+
+
+def test_shipped_scenarios_load():
+    for name, n, dim in (("planar3", 3, 2), ("panda_plane", 7, 3)):
+        sc = config.load(SCENARIOS / f"{name}.toml")
+        assert (sc.n, sc.arm.dim, sc.is_paper_arm) == (n, dim, False)
+    assert config.load(PAPER).is_paper_arm
+
+
+@pytest.mark.parametrize("edit,key", [
+    (lambda d: d["arm"].update(model="nosuch"), "model"),
+    (lambda d: d["arm"].update(model=None, urdf="no/such.urdf"), "urdf"),
+    (lambda d: d["arm"].update(urdf="x.urdf"), "urdf"),                     # both urdf and model
+    (lambda d: d["arm"].update(tip_frame="panda_nose"), "tip_frame"),
+    (lambda d: d["arm"].update(locked_joints=["panda_joint9"]), "locked_joints"),
+    (lambda d: d["arm"].update(rest_rad=[0.0] * 6), "rest_rad"),
+    (lambda d: d["arm"].update(friction_nms=[0.5] * 9), "friction_nms"),
+    (lambda d: d["arm"].update(lengths_m=[0.3, 0.3]), "lengths_m"),
+    (lambda d: d["surface"].update(point_m=[0.5, 0.0]), "normal"),          # 2 and 3 entries
+    (lambda d: d["surface"].update(point_m=[0.5, 0.0], normal=[0.0, 1.0]), "surface.kind"),  # 2-D, 3-D arm
+    (lambda d: d["surface"].update(normal=[0.0, 0.0]), "normal"),
+    (lambda d: d["surface"].update(kind="sphere"), "center_m"),
+    (lambda d: d["surface"].update(kind="cylinder", point_m=None, normal=None,
+                                   center_m=[0.5, 0.0, 0.0], radius_m=0.35), "axis"),
+    (lambda d: d["surface"].update(axis=[0.0, 0.0, 1.0]), "axis"),          # not used by a plane
+    (lambda d: d["slave"]["estimator"].update(initial_gradient=[0.0, 1.0]), "initial_gradient"),
+    (lambda d: d["slave"]["controller"].update(K_ps=[1.0] * 6), "slave.controller.K_ps"),
+    (lambda d: d["master"].update(kind="physical"), "master.kind"),
+    (lambda d: d["human"]["path"].update(kind="arc", center_m=[0.5, 0.0, 0.35]), "kind"),
+])
+def test_bad_urdf_and_surface_keys_are_named(panda_dict, edit, key):
+    d = copy.deepcopy(panda_dict)
+    edit(d)
+    msg = rejects(d)
+    *parents, leaf = key.split(".")
+    assert leaf in msg, msg
+    if parents:
+        assert ".".join(parents) in msg or f"`$.{'.'.join(parents)}" in msg, msg
+
+
+def test_urdf_file_loads_from_the_scenario(tmp_path, panda_dict):
+    arm = PlanarArm(PAPER_L, PAPER_M)
+    f = tmp_path / "planar2.urdf"
+    f.write_text(planar_urdf(arm.l, arm.m, (0.5, 0.5), arm.I))
+    d = copy.deepcopy(panda_dict)
+    d["arm"] = dict(kind="urdf", urdf=str(f), tip_frame="tip", rest_rad=[0.3, 1.0],
+                    gravity_mps2=0.0)
+    msg = rejects(d)                    # 2 joints for a 3-D task space: named, not a crash
+    assert "2 joints cannot move the tip in a 3-D task space" in msg
+
+
+def test_three_process_path_refuses_other_arms():
+    with pytest.raises(config.ScenarioError, match="arm: the three-process path carries 2 joints"):
+        check_wire(config.load(SCENARIOS / "planar3.toml"))
+    check_wire(config.load(PAPER))
+
+
+# --------------------------------------------------------------------------- n-joint cores
+class StubArm:
+    """A 3-joint arm with constant H = diag(2, 4, 8), N = (1, 2, 3), x = A q, J = A (2 x 3):
+    everything a tick computes is then worked out by hand."""
+
+    n, dim = 3, 2
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+    def dyn(self, q, qd):
+        q = np.asarray(q, float)
+        return np.diag([2.0, 4.0, 8.0]), np.array([1.0, 2.0, 3.0]), self.A @ q, self.A, np.zeros(2)
+
+    def fkj(self, q):
+        return self.A @ np.asarray(q, float), self.A
+
+    def fk(self, q):
+        return tuple(self.A @ np.asarray(q, float))
+
+
+def test_n_joint_observer_single_tick_by_hand():
+    dt = 1e-3
+    lam = (1.0e6, 2.0e4, 300.0, 50.0)          # lambda_0..3 (p = 2)
+    obs = GPIObserverN(StubArm(), lam, dt)
+    from slave_proc.observer import ObserverState
+    st = ObserverState(np.array([0.1, 0.2, 0.3]), np.array([1.0, -1.0, 0.5]),
+                       (np.array([0.5, 0.25, 0.0]), np.array([-1.0, 2.0, 4.0])))
+    q = np.array([0.1 + 1e-4, 0.2, 0.3 - 2e-4])
+    tau = np.array([3.0, 2.0, 11.0])
+    new = obs.step(st, q, tau)
+    e = np.array([1e-4, 0.0, -2e-4])
+    acc = np.array([(3 - 1) / 2, (2 - 2) / 4, (11 - 3) / 8])                      # H^-1 (tau - N)
+    np.testing.assert_allclose(new.qhat, st.qhat + dt * (st.q2hat + 50.0 * e), atol=1e-15)   # (13)
+    np.testing.assert_allclose(new.q2hat, st.q2hat + dt * (acc + st.z[0] + 300.0 * e), atol=1e-15)  # (14)
+    np.testing.assert_allclose(new.z[0], st.z[0] + dt * (st.z[1] + 2.0e4 * e), atol=1e-15)  # (15)
+    np.testing.assert_allclose(new.z[1], st.z[1] + dt * 1.0e6 * e, atol=1e-15)             # (17)
+    # with these numbers: q2hat_0 = 1 + 1e-3 (1 + 0.5 + 0.03) = 1.00153
+    assert new.q2hat[0] == pytest.approx(1.00153, abs=1e-15)
+
+
+def test_n_joint_slave_law_single_tick_by_hand():
+    """One tick of (18), (21)-(25) on the stub arm, x_m = x(q) so that e_s = 0:
+    tau = -K_vs (q2hat - qd_sd) - Qhat_s K_is int e_s - Jhat_s^T lambda_sd + Jhat_s^+ k_Fis dFbar."""
+    dt = 1e-3
+    c = SlaveControllerN(StubArm(), (1.0, 1.0, 1.0, 1.0), 10.0, 1e-4, (1.0, 1.0, 1.0),
+                         (10.0, 20.0, 30.0), (100.0, 200.0, 300.0), 0.5, dt,
+                         q_rest=(0.1, 0.2, 0.3), null_space_gain=0.0)
+    q = np.array([0.1, 0.2, 0.3])
+    st = c.initial(q, (0.0, 1.0))
+    from slave_proc.observer import ObserverState
+    st = st._replace(obs=ObserverState(q.copy(), np.array([0.3, 0.1, -0.2]),
+                                       (np.array([1.0, 0.5, 0.25]), np.zeros(3))),
+                     int_e=np.array([0.01, 0.02, 0.03]), dFbar=2.0)
+    cmd = MasterCommand((0.1, 0.2), (0.1, 0.2), 5.0)
+    new, tau, fb, _ = c.step(st, q, cmd)
+    # qd_sd = A^+ xd_m = (0.1, 0.2, 0); Jhat_s = (0, 1) A = (0, 1, 0) = Jhat_s^+
+    # -K_vs (q2hat - qd_sd) = (-2, 2, 6); K_is int e = (1, 4, 9), Qhat_s of it (1, 0, 9)
+    # -Jhat_s^T 5 = (0, -5, 0); Jhat_s^+ 0.5 * 2 = (0, 1, 0)
+    np.testing.assert_allclose(tau, (-3.0, -2.0, -3.0), atol=1e-9)
+    # (18): H zhat_1 = (2, 2, 2), f = (J J^T)^-1 J H zhat_1 = (2, 2), lambda_hat = 2 sqrt 2
+    assert fb.lambda_hat == pytest.approx(2.0 * math.sqrt(2.0), abs=1e-12)
+    assert new.dFbar == pytest.approx(2.0 + dt * (2.0 * math.sqrt(2.0) - 5.0), abs=1e-15)
+    np.testing.assert_allclose(new.int_e, st.int_e, atol=1e-12)        # e_s = 0
+    np.testing.assert_allclose(fb.xd_s, (0.3, 0.1), atol=1e-15)        # J q2hat
+
+
+def test_n_joint_estimator_turns_in_the_plane_of_jhat_and_f():
+    est = GradientEstimatorN(10.0, 1e-4, 1e-3)
+    j = est.step(np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 3.0]), 3.0)
+    c = 10.0 * 3.0 / (3.0 + 1e-4)
+    a1 = 2.0 * math.atan(math.tan(math.pi / 4) * math.exp(-c * 1e-3))
+    np.testing.assert_allclose(j, (math.sin(a1), 0.0, math.cos(a1)), atol=1e-15)
+    # in 2-D it is the planar estimator's map
+    planar = GradientEstimator(10.0, 1e-4, 1e-3)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a, b = rng.uniform(-math.pi, math.pi, 2)
+        jh = np.array([math.cos(a), math.sin(a)])
+        f = 7.0 * np.array([math.cos(b), math.sin(b)])
+        np.testing.assert_allclose(est.step(jh, f, 7.0), planar.step(tuple(jh), tuple(f), 7.0), atol=1e-13)
+
+
+def test_n_joint_observer_and_plant_reduce_to_the_2_link_fast_path():
+    arm = PlanarArm(PAPER_L, PAPER_M, friction=(1.2, 1.2), gravity=G0)
+    lam = config.load(PAPER).slave.observer.lambdas()
+    o2, on = GPIObserver(arm, lam, 1e-3), GPIObserverN(arm, lam, 1e-3)
+    q0 = arm.ik((0.32, 0.06), -1)
+    s2, sn = o2.initial(q0), on.initial(q0)
+    surf = make_surface("circle", center_m=(0.4, 0.0), radius_m=0.1)
+    p2, pn = ContactPlant(arm, surf, 1e-3, 1), ContactPlantN(arm, surf, 1e-3, 1)
+    ps2, psn = p2.initial(q0), pn.initial(q0)
+    for k in range(50):
+        tau = (3.0 * math.sin(0.1 * k) - 4.0, 2.0 + math.cos(0.05 * k))
+        ps2, t2 = p2.step(ps2, tau)
+        psn, tn = pn.step(psn, tau)
+        np.testing.assert_allclose(tn, t2, rtol=0, atol=1e-9)
+        q = p2.measure(ps2)
+        s2, sn = o2.step(s2, q, tau), on.step(sn, q, tau)
+        np.testing.assert_allclose(sn.q2hat, s2.q2hat, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(sn.z[1], s2.z[1], rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("name,ticks", [("planar3", 400), ("panda_plane", 150)])
+def test_n_joint_closed_loop_keeps_contact_and_is_reproducible(name, ticks, tmp_path):
+    from harness import sim
+    from harness.report import load_run
+    sc = config.load(SCENARIOS / f"{name}.toml")
+    runs = []
+    for i in range(2 if name == "planar3" else 1):
+        info = sim.run_reference(sc, tmp_path / f"r{i}", progress=False, ticks=ticks)
+        assert not info["faults"]
+        runs.append(load_run(tmp_path / f"r{i}")[0])
+    a = runs[0]
+    assert a["contact"].min() == 1.0                               # never left the surface
+    assert np.abs(a["phi_m"]).max() < 1e-9
+    late = a["t_s"] >= 0.1
+    err = np.abs(a["lambda_s_n"] - a["lambda_sd_n"])[late]
+    assert err.max() < 8.0 and err[-1] < 4.0                         # the force loop has closed
+    if len(runs) == 2:
+        for k in a:
+            np.testing.assert_array_equal(runs[1][k], a[k], err_msg=k)
