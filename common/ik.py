@@ -2,10 +2,10 @@
 
 The 2-link paper arm has its closed form (``PlanarArm.ik``, the elbow branch chosen by the
 scenario).  Every other arm uses ``RedundantIK``: Newton steps with the damped
-pseudo-inverse J^+ = J^T (J J^T + mu^2 I)^-1 from a seed (the previous solution), each
-followed by a step in the null space of J towards the rest posture,
+pseudo-inverse J^+ = J^T (J J^T + mu^2 I)^-1 from a seed (the previous solution), the
+first of them combined with a step in the null space of J towards the rest posture,
 
-    q <- q + J^+ (x* - x(q)) + k_0 (I - J^+ J)(q_rest - q),
+    q <- q + J^+ (x* - x(q)) + k_0 (I - J^+ J)(q_rest - q)      (first step; then Newton)
 
 with ``k_0`` = ``null_space_gain`` applied once per call (so the posture drifts towards
 q_rest at a rate of k_0 per tick while the tip tracks x*; k_0 = 0 keeps the minimum-norm
@@ -15,6 +15,8 @@ solution nearest the seed).  This is the redundancy resolution of the n-joint sc
 from __future__ import annotations
 
 import numpy as np
+
+from .linalg import spd_solve
 
 
 class RedundantIK:
@@ -26,12 +28,11 @@ class RedundantIK:
         self.mu2 = damping * damping
         self.tol = tol_m
         self.max_iter = max_iter
-        self._I = np.eye(arm.n)
         self._Im = np.eye(arm.dim)
 
-    def pinv(self, J):
-        """Damped pseudo-inverse J^T (J J^T + mu^2 I)^-1 (n x m)."""
-        return J.T @ np.linalg.inv(J @ J.T + self.mu2 * self._Im)
+    def _pinv_times(self, J, v):
+        """J^+ v without forming J^+ (one m x m Cholesky solve)."""
+        return J.T @ spd_solve(J @ J.T + self.mu2 * self._Im, v)
 
     def solve(self, x, seed):
         """q with x(q) = x to ``tol_m`` from ``seed``; raises ValueError when Newton does
@@ -40,18 +41,20 @@ class RedundantIK:
         q = np.array(seed, dtype=float)
         arm = self.arm
         xq, J = arm.fkj(q)
-        if self.k0:
-            Jp = self.pinv(J)
-            q = q + self.k0 * ((self._I - Jp @ J) @ (self.q_rest - q))
+        if self.k0:     # the null-space step and the first Newton step in one solve:
+            d = self.k0 * (self.q_rest - q)          # (I - J^+ J) d + J^+ e = d + J^+ (e - J d)
+            q = q + d + self._pinv_times(J, (x - xq) - J @ d)
             xq, J = arm.fkj(q)
         for _ in range(self.max_iter):
             err = x - xq
             if float(err @ err) <= self.tol * self.tol:
+                self.last_J = J
                 return q
-            q = q + self.pinv(J) @ err
+            q = q + self._pinv_times(J, err)
             xq, J = arm.fkj(q)
         err = x - xq
         if float(err @ err) <= (1e3 * self.tol) ** 2:
+            self.last_J = J
             return q
         raise ValueError(f"no inverse kinematics for the tip at {tuple(np.round(x, 4))} m "
                          f"(residual {np.sqrt(err @ err):.3g} m)")
@@ -68,7 +71,10 @@ class RedundantIK:
             q = qn
         return q
 
-    def velocity(self, q, xd):
-        """Minimum-norm joint velocity J(q)^+ xd [rad/s]."""
-        _, J = self.arm.fkj(q)
-        return self.pinv(J) @ np.asarray(xd, dtype=float)
+    last_J = None       # the Jacobian at the last solution ``solve`` returned
+
+    def velocity(self, q, xd, J=None):
+        """Minimum-norm joint velocity J(q)^+ xd [rad/s] (``J``: J(q) when known)."""
+        if J is None:
+            J = self.arm.fkj(q)[1]
+        return self._pinv_times(J, np.asarray(xd, dtype=float))

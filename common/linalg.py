@@ -54,3 +54,15 @@ def dot(x: Vec, y: Vec) -> float:
 def norm(x: Vec) -> float:
     return math.sqrt(sum(a * a for a in x))
 
+
+
+# ---------------------------------------------------------------- n-joint path (numpy)
+def spd_solve(a, b):
+    """Solve ``a x = b`` for a small symmetric positive definite numpy matrix (Cholesky,
+    LAPACK dposv: a fraction of ``numpy.linalg.solve``'s per-call cost); ``b`` may hold
+    several right-hand sides as columns."""
+    from scipy.linalg.lapack import dposv
+    _, x, info = dposv(a, b)
+    if info != 0:
+        raise ZeroDivisionError(f"matrix not positive definite (LAPACK dposv info {info})")
+    return x

@@ -54,6 +54,8 @@ class PinArm:
         self.model.gravity.linear = np.array(gv, dtype=float)
         self._zero = np.zeros(self.n)
         self._LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self._upper = np.triu(np.ones((self.n, self.n)))          # CRBA fills the upper triangle
+        self._strict = np.triu(np.ones((self.n, self.n)), 1)
 
     # ---------------------------------------------------------------- kinematics
     def _tip(self):
@@ -87,12 +89,12 @@ class PinArm:
         model, data = self.model, self.data
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
-        H = pin.crba(model, data, q)
-        H = np.triu(H) + np.triu(H, 1).T
+        M = pin.crba(model, data, q)
+        H = M * self._upper + (M * self._strict).T
         N = pin.nonLinearEffects(model, data, q, qd) + self.d * qd
         # kinematics at (q, qd, 0): the frame's classical acceleration is Jdot qd
         pin.forwardKinematics(model, data, q, qd, self._zero)
-        pin.computeJointJacobians(model, data, q)
+        pin.computeJointJacobians(model, data)          # from the placements just computed
         pin.updateFramePlacement(model, data, self.fid)
         x, J = self._tip()
         acc = pin.getFrameClassicalAcceleration(model, data, self.fid, self._LWA)

@@ -11,14 +11,14 @@ from dataclasses import dataclass
 from common.initial import initial_conditions
 from master_proc.master import IdealMaster
 from master_proc.physical import make_master
-from plant_proc.plant import ContactPlant
-from slave_proc.controller import SlaveController
+from plant_proc.plant import ContactPlant, make_plant
+from slave_proc.controller import SlaveController, make_slave_controller
 
 
 @dataclass
 class System:
     sc: object
-    plant: ContactPlant
+    plant: ContactPlant          # or ContactPlantN, SlaveControllerN, IdealMasterN (n joints)
     slave: SlaveController
     master: IdealMaster
     q0: tuple
@@ -41,5 +41,4 @@ class System:
 
 def build(sc) -> System:
     ic = initial_conditions(sc)
-    return System(sc, ContactPlant.from_scenario(sc), SlaveController.from_scenario(sc),
-                  make_master(sc), ic.q0, ic.x0)
+    return System(sc, make_plant(sc), make_slave_controller(sc), make_master(sc), ic.q0, ic.x0)

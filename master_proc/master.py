@@ -246,9 +246,10 @@ class IdealMasterN(IdealMaster):
         lam_sd = self.force(t)
         try:
             q_d = self.ik.solve(x_d, st.q_d)
+            Jd = self.ik.last_J
         except ValueError:
-            q_d = st.q_d
-        qd_d = self.ik.velocity(q_d, xd_d)
+            q_d, Jd = st.q_d, None
+        qd_d = self.ik.velocity(q_d, xd_d, Jd)
         lam_hat = fb.lambda_hat
         jhat = np.asarray(fb.jhat, dtype=float)
         lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
@@ -263,7 +264,7 @@ class IdealMasterN(IdealMaster):
             v_n = self.eta * float(jhat @ (xs - st.x_sa))               # Jhat xd_sa
             P = np.outer(jv, jv) / jj
             Q = self._I - P
-            u = np.linalg.solve(Q * self.Kv + P, Q @ r + jv * (v_n / jj))
+            u = np.linalg.solve(Q * self.Kv + P, Q @ r + jv * (v_n / jj))   # not symmetric
         else:
             u = r / self.Kv
         qn = st.q + dt * u

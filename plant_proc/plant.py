@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.linalg import Vec
+from common.linalg import Vec, spd_solve
 
 
 # drift of the constraint beyond which the state is projected back (checked at the start of
@@ -251,11 +251,11 @@ class ContactPlantN(ContactPlant):
         """(qdd, lambda, (x, phi, grad, phid)) at (q, v) under tau."""
         H, N, x, J, jdq = self.arm.dyn(q, v)
         if not contact:
-            return np.linalg.solve(H, tau - N), 0.0, None
+            return spd_solve(H, tau - N), 0.0, None
         phi, g, Hs = self.surf.evaln(x)
         jphi = g @ J
         xd = J @ v
-        W = np.linalg.solve(H, np.column_stack((tau - N, jphi)))
+        W = spd_solve(H, np.column_stack((tau - N, jphi)))
         a, w = W[:, 0], W[:, 1]
         phid = float(jphi @ v)
         lam = -(float(jphi @ a) + float(g @ jdq) + float(xd @ Hs @ xd) + self.a2 * phid
@@ -325,7 +325,7 @@ class ContactPlantN(ContactPlant):
             q = q - jphi * (phi / float(jphi @ jphi))
         H, _, x, J, _ = self.arm.dyn(q, v)
         jphi = self.surf.evaln(x)[1] @ J
-        w = np.linalg.solve(H, jphi)
+        w = spd_solve(H, jphi)
         return q, v - w * (float(jphi @ v) / float(jphi @ w))
 
 

@@ -181,12 +181,13 @@ class SlaveControllerN(SlaveController):
         lam_hat, f = force_estimate_n(J, H, obs.z[0])                      # (18)
         js = st.jhat @ J                                                   # (21)
         jp = js / float(js @ js)
-        q_sd, fails = st.q_sd, st.ik_failures
+        q_sd, fails, Jsd = st.q_sd, st.ik_failures, None
         try:
             q_sd = self.ik.solve(cmd.x_m, q_sd)                            # (22)
+            Jsd = self.ik.last_J
         except ValueError:
             fails += 1
-        qd_sd = self.ik.velocity(q_sd, cmd.xd_m)
+        qd_sd = self.ik.velocity(q_sd, cmd.xd_m, Jsd)
         e = q - q_sd
         i = self.Ki * st.int_e
         lam_sd = cmd.lambda_sd

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.linalg import Vec, solve
+from common.linalg import Vec, solve, spd_solve
 
 
 class ObserverState(NamedTuple):
@@ -105,7 +105,7 @@ class GPIObserverN:
         if H is None:
             H, N = self.arm.dyn(q, st.q2hat)[:2]
         dt, lam, p = self.dt, self.lam, self.p
-        acc = np.linalg.solve(H, np.asarray(tau, dtype=float) - N)          # H^-1 (tau - N)
+        acc = spd_solve(H, np.asarray(tau, dtype=float) - N)                # H^-1 (tau - N)
         e = np.asarray(q, dtype=float) - st.qhat
         qhat = st.qhat + dt * (st.q2hat + lam[p + 1] * e)                    # (13)
         q2hat = st.q2hat + dt * (acc + st.z[0] + lam[p] * e)                 # (14)
@@ -118,5 +118,5 @@ class GPIObserverN:
 def force_estimate_n(J, H, z1):
     """(18) for n joints: the least-squares Cartesian force with J^T f = H zhat_1,
     f = (J J^T)^-1 J H zhat_1 (J^-T H zhat_1 when J is square), and lambda_hat = ||f||."""
-    f = np.linalg.solve(J @ J.T, J @ (H @ z1))
+    f = spd_solve(J @ J.T, J @ (H @ z1))
     return float(np.sqrt(f @ f)), f
