@@ -198,12 +198,35 @@ class Surface(_S, kw_only=True):
 
 
 class Plant(_S, kw_only=True):
+    """``engine = "builtin"``: the rigid-constraint integrator (``plant_proc.plant``);
+    ``"mujoco"``: MuJoCo's soft contact (``plant_proc.mujoco_plant``, docs/plants.md) with
+    ``contact_timeconst_s``, ``contact_dampratio`` (MuJoCo's solref) and the tip sphere's
+    ``tip_radius_m``; substeps, Baumgarte, projection and release are the built-in's."""
+
+    engine: Literal["builtin", "mujoco"] = "builtin"
+    contact_timeconst_s: Pos | None = None
+    contact_dampratio: Pos | None = None
+    tip_radius_m: Pos | None = None
     substeps: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 1
     baumgarte_alpha_per_s: NonNeg = 0.0
     baumgarte_beta_per_s: NonNeg = 0.0
     project: bool = True
     encoder_counts_per_rev: Annotated[int, msgspec.Meta(ge=0)] = 0
     release_threshold_n: NonNeg = 0.0
+
+    def __post_init__(self):
+        mj = self.engine == "mujoco"
+        defaults = {"contact_timeconst_s": 0.002, "contact_dampratio": 1.0, "tip_radius_m": 0.001}
+        for k, v in defaults.items():
+            if getattr(self, k) is None:
+                if mj:
+                    object.__setattr__(self, k, v)
+            else:
+                _need(mj, k, 'only for engine = "mujoco"')
+        if mj:
+            for k, default in (("substeps", 1), ("baumgarte_alpha_per_s", 0.0),
+                               ("baumgarte_beta_per_s", 0.0), ("release_threshold_n", 0.0)):
+                _need(getattr(self, k) == default, k, 'only for engine = "builtin"')
 
 
 class Observer(_S, kw_only=True):
@@ -479,6 +502,13 @@ class Scenario(_S, kw_only=True):
         if self.master.arm is not None:
             _need(len(self.master.arm.lengths_m or ()) == n, "master.arm.lengths_m",
                   f"master and slave arms need the same number of joints ({n})")
+        if self.plant.engine == "mujoco":
+            _need(self.arm.kind == "planar", "plant.engine",
+                  'the MuJoCo plant is generated for planar arms (arm.kind = "planar")')
+            _need(self.surface.kind in ("circle", "plane") and self.surface.side == "outside",
+                  "plant.engine", "the MuJoCo plant models a circle (side = \"outside\") or a plane")
+            _need(self.plant.contact_timeconst_s >= 2.0 * self.run.period_s, "plant.contact_timeconst_s",
+                  f"MuJoCo needs at least two time steps ({2.0 * self.run.period_s:g} s)")
         surf = self.surface.build()
         start = self.human.path.start_m
         off = surf.phi(start)

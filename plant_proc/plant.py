@@ -330,7 +330,11 @@ class ContactPlantN(ContactPlant):
 
 
 def make_plant(sc):
-    """The plant of a scenario: the 2-link fast path for the paper arm."""
+    """The plant of a scenario: MuJoCo when asked, else the built-in rigid integrator (the
+    2-link fast path for the paper arm)."""
+    if sc.plant.engine == "mujoco":
+        from .mujoco_plant import MujocoPlant
+        return MujocoPlant.from_scenario(sc)
     if sc.is_paper_arm:
         return ContactPlant.from_scenario(sc)
     return ContactPlantN.from_scenario(sc)

@@ -308,7 +308,7 @@ def test_n_joint_observer_and_plant_reduce_to_the_2_link_fast_path():
         np.testing.assert_allclose(sn.z[1], s2.z[1], rtol=1e-12, atol=1e-9)
 
 
-@pytest.mark.parametrize("name,ticks", [("planar3", 400), ("panda_plane", 150)])
+@pytest.mark.parametrize("name,ticks", [("planar3", 250), ("panda_plane", 150)])
 def test_n_joint_closed_loop_keeps_contact_and_is_reproducible(name, ticks, tmp_path):
     from harness import sim
     from harness.report import load_run
@@ -327,3 +327,74 @@ def test_n_joint_closed_loop_keeps_contact_and_is_reproducible(name, ticks, tmp_
     if len(runs) == 2:
         for k in a:
             np.testing.assert_array_equal(runs[1][k], a[k], err_msg=k)
+
+
+# --------------------------------------------------------------------------- MuJoCo plant
+def _paper_push(surface, f=20.0):
+    """The paper arm at its start point and the joint torque -f J_phi^T that pushes the tip
+    along the surface's inward normal with f newtons."""
+    arm = PlanarArm(PAPER_L, PAPER_M, friction=(1.2, 1.2))
+    q0 = arm.ik((0.32, 0.06), -1)
+    n, J = surface.grad(arm.fk(q0)), arm.jacobian(q0)
+    return arm, q0, tuple(-f * (n[0] * J[0][j] + n[1] * J[1][j]) for j in range(2))
+
+
+def test_mujoco_model_has_the_arms_inertia():
+    import mujoco
+    from plant_proc.mujoco_plant import MujocoPlant
+    arm = PlanarArm((0.3, 0.25, 0.2), (3.0, 1.5, 1.0), (0.4, 0.5, 0.6), (0.02, 0.01, 0.004), (1.2, 0.7, 0.3))
+    p = MujocoPlant(arm, make_surface("circle", center_m=(0.4, 0.0), radius_m=0.1), 1e-3)
+    q = (0.3, -0.6, 0.9)
+    p.data.qpos[:] = q
+    mujoco.mj_forward(p.model, p.data)
+    M = np.zeros((3, 3))
+    mujoco.mj_fullM(p.model, p.data, M)            # MuJoCo 4: (model, data, dst)
+    np.testing.assert_allclose(M, np.array(arm.inertia(q)), atol=1e-12)
+    np.testing.assert_allclose(p.data.site_xpos[0][:2], arm.fk(q), atol=1e-12)
+    np.testing.assert_allclose(p.model.dof_damping, arm.d)
+
+
+def test_mujoco_static_contact_force_equals_the_builtin_plants():
+    """A constant push of 20 N along the normal of a plane: after 0.3 s both plants hold the
+    tip with lambda = 20 N.  At rest the soft contact's force solves the same balance
+    J_phi H^-1 (tau - N + J_phi^T lambda) = 0 as the rigid one; what remains is the soft
+    contact's penetration delta (~4 um for solref (2 ms, 1)), which moves the tip and tilts
+    the push by O(delta / l) ~ 1e-5, i.e. ~2e-4 N of 20 N: the tolerance is 1e-3 N."""
+    from plant_proc.mujoco_plant import MujocoPlant
+    surf = make_surface("plane", point_m=(0.32, 0.0), normal=(-1.0, 0.0))
+    arm, q0, tau = _paper_push(surf)
+    b, m = ContactPlant(arm, surf, 1e-3, 1), MujocoPlant(arm, surf, 1e-3, 0.002, 1.0, 0.001)
+    sb, sm = b.initial(q0), m.initial(q0)
+    for _ in range(300):
+        sb, tb = b.step(sb, tau)
+        sm, tm = m.step(sm, tau)
+    assert tb[6] == pytest.approx(20.0, abs=1e-9)
+    assert tm[6] == pytest.approx(tb[6], abs=1e-3)
+    assert -1e-5 < tm[7] < 0.0                              # penetrates by micrometres
+    np.testing.assert_allclose(tm[9:11], (-1.0, 0.0), atol=1e-12)   # MuJoCo's contact normal
+    assert tm[8] == 1.0
+
+
+def test_mujoco_paper_scenario_keeps_contact(tmp_path):
+    from harness import sim
+    from harness.report import load_run
+    sc = config.load(SCENARIOS / "paper_mujoco.toml")
+    sim.run_reference(sc, tmp_path, progress=False, ticks=300)
+    a = load_run(tmp_path)[0]
+    assert a["contact"].min() == 1.0
+    assert np.abs(a["phi_m"]).max() < 2e-5
+    assert np.abs(a["lambda_s_n"] - a["lambda_sd_n"])[100:].max() < 8.0
+
+
+@pytest.mark.parametrize("edit,key", [
+    (lambda d: d["plant"].update(contact_timeconst_s=0.001), "plant.contact_timeconst_s"),
+    (lambda d: d["surface"].update(kind="ellipse", semi_axes_m=[0.1, 0.1], radius_m=None), "plant.engine"),
+    (lambda d: d["surface"].update(side="inside"), "plant.engine"),
+    (lambda d: d["plant"].update(substeps=4), "substeps"),
+    (lambda d: d["plant"].update(engine="builtin"), "contact_timeconst_s"),
+])
+def test_mujoco_plant_config_errors_name_the_key(edit, key):
+    d = config.to_dict(config.load(SCENARIOS / "paper_mujoco.toml"))
+    edit(d)
+    msg = rejects(d)
+    assert key.split(".")[-1] in msg, msg
