@@ -198,3 +198,37 @@ def timing_figure(timing: dict, out_path: str | Path, mode: str = "") -> Path:
     out_path = Path(out_path)
     _save(fig, out_path)
     return out_path
+
+
+def plants_figure(builtin: dict, mujoco: dict, out_path: str | Path) -> Path:
+    """docs/plants.md's figure: the same scenario on the built-in (rigid) and the MuJoCo
+    (soft) plant -- contact forces, their differences, and MuJoCo's penetration against its
+    force (the contact's compliance).  ``builtin``/``mujoco``: record arrays of the two runs."""
+    t = builtin["t_s"]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    ax[0, 0].plot(t, builtin["lambda_sd_n"], label="lambda_sd", **STYLE["desired"])
+    ax[0, 0].plot(t, builtin["lambda_s_n"], color="tab:red", lw=1.2, label="lambda_s built-in")
+    ax[0, 0].plot(t, mujoco["lambda_s_n"], color="tab:green", lw=1.0, ls="--", label="lambda_s MuJoCo")
+    ax[0, 0].set(xlabel="t [s]", ylabel="force [N]", title="Contact force")
+    ax[0, 0].legend(fontsize=8)
+    ax[0, 1].plot(t, mujoco["lambda_s_n"] - builtin["lambda_s_n"], lw=1.0, label="lambda_s")
+    ax[0, 1].plot(t, mujoco["lambda_hat_n"] - builtin["lambda_hat_n"], lw=1.0, label="lambda_hat (observer)")
+    ax[0, 1].set(xlabel="t [s]", ylabel="MuJoCo - built-in [N]", title="Difference between the plants",
+                 ylim=(-0.05, 0.05))
+    ax[0, 1].legend(fontsize=8)
+    m = t >= 1.0
+    ax[1, 0].plot(t, mujoco["lambda_hat_n"] - mujoco["lambda_s_n"], color="tab:green", lw=1.0, label="MuJoCo")
+    ax[1, 0].plot(t, builtin["lambda_hat_n"] - builtin["lambda_s_n"], color="tab:red", lw=1.0, ls="--",
+                  label="built-in")
+    ax[1, 0].set(xlabel="t [s]", ylabel="lambda_hat - lambda_s [N]", title="Force estimation error",
+                 ylim=(-1.0, 1.0))
+    ax[1, 0].legend(fontsize=8)
+    ax[1, 1].plot(mujoco["lambda_s_n"][m], -mujoco["phi_m"][m] * 1e6, ".", ms=1, color="tab:green")
+    ax[1, 1].set(xlabel="lambda_s [N] (t >= 1 s)", ylabel="penetration -phi [um]",
+                 title="MuJoCo soft contact: penetration against force")
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
