@@ -13,7 +13,7 @@ from __future__ import annotations
 from common.initial import initial_conditions
 from common.nodes import InputSpec, Node, clamp_torque
 
-from .plant import make_plant
+from .engine import make_plant
 
 
 class PlantNode(Node):

@@ -327,14 +327,3 @@ class ContactPlantN(ContactPlant):
         jphi = self.surf.evaln(x)[1] @ J
         w = spd_solve(H, jphi)
         return q, v - w * (float(jphi @ v) / float(jphi @ w))
-
-
-def make_plant(sc):
-    """The plant of a scenario: MuJoCo when asked, else the built-in rigid integrator (the
-    2-link fast path for the paper arm)."""
-    if sc.plant.engine == "mujoco":
-        from .mujoco_plant import MujocoPlant
-        return MujocoPlant.from_scenario(sc)
-    if sc.is_paper_arm:
-        return ContactPlant.from_scenario(sc)
-    return ContactPlantN.from_scenario(sc)
