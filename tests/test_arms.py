@@ -398,3 +398,38 @@ def test_mujoco_plant_config_errors_name_the_key(edit, key):
     edit(d)
     msg = rejects(d)
     assert key.split(".")[-1] in msg, msg
+
+
+def test_n_joint_cores_reproduce_the_paper_fast_path_in_closed_loop():
+    """The paper scenario for 300 ticks through the n-joint plant, slave and master (numpy,
+    numerical IK) against the 2-link fast path: with a square Jacobian the IK has one
+    solution on the branch of the seed and no null space, so both compute the same closed
+    loop; they differ by rounding and the IK's damping (mu^2 = 1e-12)."""
+    from common.trajectory import DesiredForce, make_path
+    from harness.system import build
+    from master_proc.master import IdealMasterN
+    sc = config.load(PAPER)
+    fast = build(sc)
+    arm, dt, h, m, s = sc.arm.build(), sc.run.period_s, sc.human, sc.master, sc.slave
+    c = s.controller
+    plant = ContactPlantN.from_scenario(sc)
+    slave = SlaveControllerN(arm, s.observer.lambdas(), s.estimator.gamma, s.estimator.epsilon_n,
+                             c.K_ps, c.K_vs, c.K_is, c.k_Fis, dt, fast.q0, null_space_gain=0.0)
+    master = IdealMasterN(arm, h.K_ph, h.K_vh, h.K_ih, h.k_Fh, h.k_Fih, m.k_Fv, m.k_Fiv, m.eta_per_s,
+                          make_path(h.path), DesiredForce(h.force), dt, fast.q0, null_space_gain=0.0)
+    jhat0 = tuple(s.estimator.initial_gradient)
+    fs = fast.initial_states()
+    ns = (plant.initial(fast.q0), slave.initial(fast.q0, jhat0), master.initial(fast.q0, fast.x0))
+    worst = 0.0
+    for k in range(300):
+        rows = []
+        for (p, sl, ma), (ps, ss, ms) in (((fast.plant, fast.slave, fast.master), fs), ((plant, slave, master), ns)):
+            mc = ma.output(ms, k)
+            ss, tau, fb, _ = sl.step(ss, p.measure(ps), mc)
+            ps, truth = p.step(ps, tau)
+            ms, _ = ma.step(ms, fb, k)
+            rows.append((ps, ss, ms, np.array(truth), np.array(tau)))
+        fs, ns = rows[0][:3], rows[1][:3]
+        np.testing.assert_allclose(rows[1][4], rows[0][4], rtol=0, atol=1e-6, err_msg=f"tau, tick {k}")
+        worst = max(worst, float(np.abs(rows[1][3] - rows[0][3]).max()))
+    assert worst < 1e-7, worst          # seen: 1.3e-8 (lambda_s ~ 40 N: 3e-10 relative)
