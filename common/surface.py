@@ -49,7 +49,6 @@ class _Planar:
         return phi, np.array((gx, gy)), np.array(((hxx, hxy), (hxy, hyy)))
 
 
-
 @register("circle")
 class Circle(_Planar):
     """Circle of centre (h, k) and radius r, the paper's (86), as a signed distance.

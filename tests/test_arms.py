@@ -153,7 +153,7 @@ def rejects(d) -> str:
 
 
 def test_shipped_scenarios_load():
-    for name, n, dim in (("planar3", 3, 2), ("panda_plane", 7, 3)):
+    for name, n, dim in (("planar3", 3, 2), ("panda_plane", 7, 3), ("panda_sphere", 7, 3)):
         sc = config.load(SCENARIOS / f"{name}.toml")
         assert (sc.n, sc.arm.dim, sc.is_paper_arm) == (n, dim, False)
     assert config.load(PAPER).is_paper_arm
