@@ -199,7 +199,8 @@ class Surface(_S, kw_only=True):
 
 class Plant(_S, kw_only=True):
     """``engine = "builtin"``: the rigid-constraint integrator (``plant_proc.plant``);
-    ``"mujoco"``: MuJoCo's soft contact (``plant_proc.mujoco_plant``, docs/plants.md) with
+    ``"mujoco"``: MuJoCo's soft contact (``plant_proc.mujoco_plant``, docs/plants.md; planar
+    and URDF arms) with
     ``contact_timeconst_s``, ``contact_dampratio`` (MuJoCo's solref) and the tip sphere's
     ``tip_radius_m``; substeps, Baumgarte, projection and release are the built-in's."""
 
@@ -503,10 +504,9 @@ class Scenario(_S, kw_only=True):
             _need(len(self.master.arm.lengths_m or ()) == n, "master.arm.lengths_m",
                   f"master and slave arms need the same number of joints ({n})")
         if self.plant.engine == "mujoco":
-            _need(self.arm.kind == "planar", "plant.engine",
-                  'the MuJoCo plant is generated for planar arms (arm.kind = "planar")')
-            _need(self.surface.kind in ("circle", "plane") and self.surface.side == "outside",
-                  "plant.engine", "the MuJoCo plant models a circle (side = \"outside\") or a plane")
+            kinds = ("circle", "plane") if dim == 2 else ("plane", "sphere", "cylinder")
+            _need(self.surface.kind in kinds and self.surface.side == "outside", "plant.engine",
+                  f"the MuJoCo plant models {', '.join(kinds)} in {dim}-D with side = \"outside\"")
             _need(self.plant.contact_timeconst_s >= 2.0 * self.run.period_s, "plant.contact_timeconst_s",
                   f"MuJoCo needs at least two time steps ({2.0 * self.run.period_s:g} s)")
         surf = self.surface.build()

@@ -1,8 +1,13 @@
 """The slave arm and its surface simulated by MuJoCo: soft contact in place of the rigid
 constraint (``[plant] engine = "mujoco"``; docs/plants.md).
 
-The MJCF model is generated from the scenario (``mjcf``): one hinge about z per link of the
-planar arm, each body with the scenario's mass, centre of mass and central inertia
+The model is generated from the scenario.  A URDF arm (``urdf_model``): the scenario's URDF
+without its visual and collision elements (MuJoCo computes nothing from meshes), the
+``locked_joints`` made fixed, static bodies kept (``fusestatic = false``) so that the tip
+frame is a body, joint limits off and joint damping ``friction_nms`` (the built-in plant
+has neither limits nor other friction), gravity along -z; the tip sphere at the tip frame
+(plus ``tip_offset_m``) and the surface -- a 3-D plane, a sphere or a cylinder, shrunk by the
+tip radius -- are the only geoms.  A planar arm (``mjcf``): one hinge about z per link, each body with the scenario's mass, centre of mass and central inertia
 (``izz = I_a``), joint damping ``d_a`` (the viscous friction D), gravity along -y; a small
 sphere of radius ``tip_radius_m`` at the tip is the only geom that collides, with a static
 geom for the surface: the circle as a vertical cylinder of radius ``r - tip_radius`` (so the
@@ -27,11 +32,12 @@ The encoders (and the CAN quantisation) see ``measure`` as for the built-in plan
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from typing import NamedTuple
 
 import numpy as np
 
-from .plant import ContactPlant
+from .plant import ContactPlant, ContactPlantN
 
 
 class MujocoState(NamedTuple):
@@ -73,18 +79,82 @@ def mjcf(arm, surface, dt: float, timeconst: float, dampratio: float, tip_radius
     return "".join(parts)
 
 
+def urdf_model(cfg, surface, dt: float, timeconst: float, dampratio: float, tip_radius: float):
+    """The compiled MuJoCo model of a scenario's URDF arm (``cfg``: its ``[arm]`` table) and
+    its 3-D surface; see the module docstring."""
+    import mujoco
+    from common.pinarm import _resolve, example_robot_urdf
+    root = ET.parse(_resolve(cfg.urdf) if cfg.urdf else example_robot_urdf(cfg.model)).getroot()
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for e in link.findall(tag):
+                link.remove(e)
+    for j in root.iter("joint"):
+        if j.get("name") in cfg.locked_joints:
+            j.set("type", "fixed")
+    ext = ET.SubElement(root, "mujoco")
+    ET.SubElement(ext, "compiler", fusestatic="false", discardvisual="true")
+    spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
+    spec.option.timestep = dt
+    spec.option.gravity = [0.0, 0.0, -cfg.gravity_mps2]
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    friction = cfg.friction_nms or [0.0] * len(spec.joints)
+    for j, d in zip(spec.joints, friction):
+        j.damping = [d, 0.0, 0.0]      # MuJoCo 4: (linear, higher-order terms)
+        j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    body = spec.body(cfg.tip_frame)
+    if body is None:
+        raise ValueError(f"plant.engine: the tip frame {cfg.tip_frame!r} is not a body of the URDF")
+    r = float(tip_radius)
+    offset = list(cfg.tip_offset_m or (0.0, 0.0, 0.0))
+
+    def collider(parent, name, kind, size, pos, zaxis=None):
+        g = parent.add_geom()
+        g.name, g.type, g.size, g.pos = name, kind, size, pos
+        if zaxis is not None:
+            g.alt.type = mujoco.mjtOrientation.mjORIENTATION_ZAXIS
+            g.alt.zaxis = zaxis
+        g.contype = g.conaffinity = 1
+        g.condim = 1
+        g.solref = [timeconst, dampratio]
+
+    collider(body, "tip", mujoco.mjtGeom.mjGEOM_SPHERE, [r, 0.0, 0.0], offset)
+    site = body.add_site()
+    site.name, site.pos = "tip", offset
+    kind = type(surface).__name__
+    G = mujoco.mjtGeom
+    if kind == "Plane3":
+        collider(spec.worldbody, "surface", G.mjGEOM_PLANE, [0.0, 0.0, 1.0],
+                 list(surface.p - r * surface.n), list(surface.n))
+    elif kind == "Sphere" and surface.s > 0:
+        collider(spec.worldbody, "surface", G.mjGEOM_SPHERE, [surface.r - r, 0.0, 0.0], list(surface.c))
+    elif kind == "Cylinder" and surface.s > 0:
+        axis = np.linalg.eigh(np.eye(3) - surface.P)[1][:, -1]          # the unit axis a
+        collider(spec.worldbody, "surface", G.mjGEOM_CYLINDER, [surface.r - r, 10.0, 0.0],
+                 list(surface.c), list(axis))
+    else:
+        raise ValueError(f"plant.engine: the MuJoCo plant models a 3-D plane, or a sphere or a "
+                         f"cylinder with the tip outside, not this {kind.lower()}")
+    return spec.compile()
+
+
 class MujocoPlant(ContactPlant):
-    """``ContactPlant``'s interface (initial, measure, step, truth_columns) on MuJoCo."""
+    """``ContactPlant``'s interface (initial, measure, step, truth_columns) on MuJoCo.
+    ``model``: a compiled MuJoCo model of ``arm`` and ``surface`` (default: ``mjcf`` of a
+    planar arm)."""
 
     def __init__(self, arm, surface, dt: float, timeconst: float = 0.002, dampratio: float = 1.0,
-                 tip_radius: float = 0.001, encoder_counts_per_rev: int = 0):
+                 tip_radius: float = 0.001, encoder_counts_per_rev: int = 0, model=None):
         import mujoco
         self._mj = mujoco
         self.arm, self.surf = arm, surface
-        self.n, self.dim = arm.n, 2
+        self.n, self.dim = arm.n, arm.dim
         self.dt = float(dt)
-        self.xml = mjcf(arm, surface, dt, timeconst, dampratio, tip_radius)
-        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        if model is None:
+            self.xml = mjcf(arm, surface, dt, timeconst, dampratio, tip_radius)
+            model = mujoco.MjModel.from_xml_string(self.xml)
+        self.model = model
         self.data = mujoco.MjData(self.model)
         self.q_lsb = 2.0 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
         self._surface_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "surface")
@@ -95,8 +165,12 @@ class MujocoPlant(ContactPlant):
     @classmethod
     def from_scenario(cls, sc):
         p = sc.plant
-        return cls(sc.arm.build(), sc.surface.build(), sc.run.period_s, p.contact_timeconst_s,
-                   p.contact_dampratio, p.tip_radius_m, p.encoder_counts_per_rev)
+        surf = sc.surface.build()
+        args = (sc.run.period_s, p.contact_timeconst_s, p.contact_dampratio, p.tip_radius_m)
+        model = urdf_model(sc.arm, surf, *args) if sc.arm.kind == "urdf" else None
+        return cls(sc.arm.build(), surf, *args, p.encoder_counts_per_rev, model)
+
+    truth_columns = ContactPlantN.truth_columns       # the task space's dimension (2 or 3)
 
     def initial(self, q0) -> MujocoState:
         x = self.arm.fk(q0)
@@ -110,7 +184,7 @@ class MujocoPlant(ContactPlant):
             pair = (c.geom1, c.geom2)
             if self._surface_id in pair and self._tip_id in pair:
                 self._mj.mj_contactForce(self.model, d, i, self._f6)
-                nrm = np.array(c.frame[:2])
+                nrm = np.array(c.frame[:self.dim])
                 if c.geom1 == self._tip_id:          # the frame's normal points geom1 -> geom2
                     nrm = -nrm
                 return float(self._f6[0]), nrm
@@ -125,13 +199,12 @@ class MujocoPlant(ContactPlant):
         d.qfrc_applied[:] = tau
         d.time = 0.0
         self._mj.mj_step(self.model, d)      # forward dynamics at the tick's start, then Euler
-        x = d.site_xpos[self._site]
-        x0, x1 = float(x[0]), float(x[1])
-        phi, gx, gy = self.surf.eval(x0, x1)[:3]
+        x = tuple(float(v) for v in d.site_xpos[self._site][:self.dim])
+        phi, grad, _ = self.surf.evaln(np.array(x))
         con = self._tip_contact()
-        lam, (nx, ny), on = ((con[0], con[1], con[0] > 0.0) if con is not None
-                             else (0.0, (gx, gy), False))
-        truth = tuple(st.q) + tuple(st.qd) + (x0, x1, lam, phi, 1.0 if on else 0.0, float(nx), float(ny))
+        lam, nrm, on = (con[0], con[1], con[0] > 0.0) if con is not None else (0.0, grad, False)
+        truth = (tuple(st.q) + tuple(st.qd) + x + (lam, float(phi), 1.0 if on else 0.0)
+                 + tuple(float(v) for v in nrm))
         new = MujocoState(tuple(float(v) for v in d.qpos), tuple(float(v) for v in d.qvel), on,
                           tuple(float(v) for v in d.qacc_warmstart))
         return new, truth

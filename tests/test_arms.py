@@ -153,7 +153,8 @@ def rejects(d) -> str:
 
 
 def test_shipped_scenarios_load():
-    for name, n, dim in (("planar3", 3, 2), ("panda_plane", 7, 3), ("panda_sphere", 7, 3)):
+    for name, n, dim in (("planar3", 3, 2), ("panda_plane", 7, 3), ("panda_sphere", 7, 3),
+                         ("panda_mujoco", 7, 3)):
         sc = config.load(SCENARIOS / f"{name}.toml")
         assert (sc.n, sc.arm.dim, sc.is_paper_arm) == (n, dim, False)
     assert config.load(PAPER).is_paper_arm
@@ -433,3 +434,43 @@ def test_n_joint_cores_reproduce_the_paper_fast_path_in_closed_loop():
         np.testing.assert_allclose(rows[1][4], rows[0][4], rtol=0, atol=1e-6, err_msg=f"tau, tick {k}")
         worst = max(worst, float(np.abs(rows[1][3] - rows[0][3]).max()))
     assert worst < 1e-7, worst          # seen: 1.3e-8 (lambda_s ~ 40 N: 3e-10 relative)
+
+
+def test_mujoco_model_of_the_urdf_arm_is_pinocchios():
+    """The Panda's MuJoCo model (from the same URDF, fingers locked) has Pinocchio's H, N and
+    tip position at a random state, and a 3-D plane, sphere and cylinder as its surface."""
+    import mujoco
+    from plant_proc.engine import make_plant
+    sc = config.load(SCENARIOS / "panda_mujoco.toml")
+    p = make_plant(sc)
+    arm = sc.arm.build()
+    rng = np.random.default_rng(7)
+    q = np.array(sc.arm.rest()) + rng.uniform(-0.3, 0.3, 7)
+    qd = rng.uniform(-1.0, 1.0, 7)
+    p.data.qpos[:], p.data.qvel[:] = q, qd
+    mujoco.mj_forward(p.model, p.data)
+    M = np.zeros((7, 7))
+    mujoco.mj_fullM(p.model, p.data, M)
+    H, N, x, _, _ = arm.dyn(q, qd)
+    np.testing.assert_allclose(M, H, atol=1e-12)
+    np.testing.assert_allclose(p.data.qfrc_bias + p.model.dof_damping * qd, N, atol=1e-10)
+    np.testing.assert_allclose(p.data.site_xpos[0], x, atol=1e-12)
+    d = config.to_dict(sc)
+    G = mujoco.mjtGeom
+    tilt = np.array([0.3, 0.0, 1.0]) / math.hypot(0.3, 1.0)
+    for surf, want, zaxis in (
+            ({"kind": "sphere", "center_m": [0.45, -0.1, 0.05], "radius_m": 0.3}, G.mjGEOM_SPHERE, None),
+            ({"kind": "cylinder", "center_m": [0.45, -0.1, 0.2], "axis": [0.0, 2.0, 0.0],
+              "radius_m": 0.15}, G.mjGEOM_CYLINDER, (0.0, 1.0, 0.0)),
+            ({"kind": "plane", "point_m": [0.45, -0.1, 0.35], "normal": [0.3, 0.0, 1.0]}, G.mjGEOM_PLANE, tilt)):
+        d2 = copy.deepcopy(d)
+        d2["surface"] = surf
+        ps = make_plant(msgspec.convert(d2, type=config.Scenario))
+        gid = mujoco.mj_name2id(ps.model, mujoco.mjtObj.mjOBJ_GEOM, "surface")
+        assert ps.model.ngeom == 2 and int(ps.model.geom_type[gid]) == int(want)
+        if "radius_m" in surf:
+            assert ps.model.geom_size[gid][0] == pytest.approx(surf["radius_m"] - 0.001)   # less the tip
+        if zaxis is not None:              # the geom's z axis: the cylinder's axis, the plane's normal
+            mujoco.mj_forward(ps.model, ps.data)
+            z = ps.data.geom_xmat[gid].reshape(3, 3)[:, 2]
+            assert abs(float(z @ np.asarray(zaxis))) == pytest.approx(1.0, abs=1e-12)
