@@ -79,7 +79,10 @@ class MasterCommand(NamedTuple):
 
     @classmethod
     def from_values(cls, v) -> MasterCommand:
-        return cls((v[0], v[1]), (v[2], v[3]), v[4])
+        if len(v) == 5:
+            return cls((v[0], v[1]), (v[2], v[3]), v[4])
+        m = (len(v) - 1) // 2          # the n-joint path's 3-D task space (in-process only)
+        return cls(tuple(v[:m]), tuple(v[m:2 * m]), v[2 * m])
 
 
 class SlaveFeedback(NamedTuple):
@@ -97,12 +100,29 @@ class SlaveFeedback(NamedTuple):
 
     @classmethod
     def from_values(cls, v) -> SlaveFeedback:
-        return cls(v[0], (v[1], v[2]), (v[3], v[4]), (v[5], v[6]), v[7])
+        if len(v) == 8:
+            return cls(v[0], (v[1], v[2]), (v[3], v[4]), (v[5], v[6]), v[7])
+        m = (len(v) - 2) // 3          # the n-joint path's 3-D task space (in-process only)
+        return cls(v[0], tuple(v[1:1 + m]), tuple(v[1 + m:1 + 2 * m]), tuple(v[1 + 2 * m:1 + 3 * m]),
+                   v[1 + 3 * m])
 
 GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_rad_s_0", 1e5),
                                        ("qd_rad_s_1", 1e5), ("lambda_s_n", 1e7), ("phi_m", 1e3),
                                        ("contact", 1.0)])
 TYPES = {t.code: t for t in (JOINT_STATE, JOINT_COMMAND, MASTER_COMMAND, SLAVE_FEEDBACK, GROUND_TRUTH)}
+
+
+def check_wire(sc) -> None:
+    """Raise ``ScenarioError`` when a scenario's messages do not fit this wire format: the
+    payloads above (and the CAN frames of docs/can.md) carry 2 joints and a planar task
+    space, so the three-process path runs the 2-link planar arm only; every other arm runs
+    in-process (``teleop sim``)."""
+    if not sc.is_paper_arm:
+        from .config import ScenarioError
+        raise ScenarioError(
+            f"arm: the three-process path carries 2 joints and a 2-D task space (schema "
+            f"version {SCHEMA_VERSION}); this arm has {sc.n} joints and a {sc.arm.dim}-D task "
+            "space: run it in-process with `teleop sim`")
 
 
 class Decoded(NamedTuple):

@@ -1,0 +1,80 @@
+"""Inverse kinematics of the tip position for arms of any number of joints (numpy).
+
+The 2-link paper arm has its closed form (``PlanarArm.ik``, the elbow branch chosen by the
+scenario).  Every other arm uses ``RedundantIK``: Newton steps with the damped
+pseudo-inverse J^+ = J^T (J J^T + mu^2 I)^-1 from a seed (the previous solution), the
+first of them combined with a step in the null space of J towards the rest posture,
+
+    q <- q + J^+ (x* - x(q)) + k_0 (I - J^+ J)(q_rest - q)      (first step; then Newton)
+
+with ``k_0`` = ``null_space_gain`` applied once per call (so the posture drifts towards
+q_rest at a rate of k_0 per tick while the tip tracks x*; k_0 = 0 keeps the minimum-norm
+solution nearest the seed).  This is the redundancy resolution of the n-joint scheme
+(docs/model.md): it makes q_d (human) and q_sd (slave) unique, smooth and deterministic.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .linalg import spd_solve
+
+
+class RedundantIK:
+    def __init__(self, arm, q_rest, null_space_gain: float = 0.002, damping: float = 1e-6,
+                 tol_m: float = 1e-12, max_iter: int = 20):
+        self.arm = arm
+        self.q_rest = np.array(q_rest, dtype=float)
+        self.k0 = float(null_space_gain)
+        self.mu2 = damping * damping
+        self.tol = tol_m
+        self.max_iter = max_iter
+        self._Im = np.eye(arm.dim)
+
+    def _pinv_times(self, J, v):
+        """J^+ v without forming J^+ (one m x m Cholesky solve)."""
+        return J.T @ spd_solve(J @ J.T + self.mu2 * self._Im, v)
+
+    def solve(self, x, seed):
+        """q with x(q) = x to ``tol_m`` from ``seed``; raises ValueError when Newton does
+        not converge (out of reach or singular: the caller keeps its last solution)."""
+        x = np.asarray(x, dtype=float)
+        q = np.array(seed, dtype=float)
+        arm = self.arm
+        xq, J = arm.fkj(q)
+        if self.k0:     # the null-space step and the first Newton step in one solve:
+            d = self.k0 * (self.q_rest - q)          # (I - J^+ J) d + J^+ e = d + J^+ (e - J d)
+            q = q + d + self._pinv_times(J, (x - xq) - J @ d)
+            xq, J = arm.fkj(q)
+        for _ in range(self.max_iter):
+            err = x - xq
+            if float(err @ err) <= self.tol * self.tol:
+                self.last_J = J
+                return q
+            q = q + self._pinv_times(J, err)
+            xq, J = arm.fkj(q)
+        err = x - xq
+        if float(err @ err) <= (1e3 * self.tol) ** 2:
+            self.last_J = J
+            return q
+        raise ValueError(f"no inverse kinematics for the tip at {tuple(np.round(x, 4))} m "
+                         f"(residual {np.sqrt(err @ err):.3g} m)")
+
+    def rest_posture(self, x, iterations: int = 500):
+        """The fixed point of ``solve`` at a fixed target: the IK solution whose offset from
+        q_rest is orthogonal to the self-motion (the start posture of every n-joint core,
+        so that the null-space pull starts at rest)."""
+        q = self.q_rest
+        for _ in range(iterations):
+            qn = self.solve(x, q)
+            if float(np.max(np.abs(qn - q))) < 1e-13:
+                return qn
+            q = qn
+        return q
+
+    last_J = None       # the Jacobian at the last solution ``solve`` returned
+
+    def velocity(self, q, xd, J=None):
+        """Minimum-norm joint velocity J(q)^+ xd [rad/s] (``J``: J(q) when known)."""
+        if J is None:
+            J = self.arm.fkj(q)[1]
+        return self._pinv_times(J, np.asarray(xd, dtype=float))
