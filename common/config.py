@@ -347,6 +347,53 @@ class Can(_S, kw_only=True):
     heartbeat_s: Pos = 0.02
 
 
+class Scheme(_S, kw_only=True):
+    """The bilateral architecture (docs/schemes.md).  ``kind = "paper"``: the paper's scheme
+    (sections [slave], [master]; every other key here must keep its default).  The others
+    run on the physical master's device (``master.arm`` or its default haptic device) with a
+    slave position controller, the same arm, surface, human and links:
+    ``direct`` (position-force: x_sd = x_m, the master renders the slave's force),
+    ``wave`` (wave variables, impedance ``wave_impedance_ns_m``), ``tdpa`` (direct with the
+    time-domain passivity observer/controller at both ports).
+
+    ``force``: the force fed back, the observer's estimate (18) ("estimated", no sensor) or
+    the plant's true contact force ("measured", a force sensor on the link
+    ``force_sensor``).  ``slave_pd``: "task" (F = kp (x_sd - x_s) + kd (xd_sd - xd_s_hat),
+    tau = J^T F) or "joint" (slave.controller.K_ps, K_vs on q_sd = IK(x_sd)).
+    The operator: the human's tangential PID (34) and a force source pushing along the
+    estimated normal, f_push = lambda_sd + ``human_force_ki_per_s`` int (lambda_sd - lambda_felt),
+    with hand damping ``hand_damping_ns_m`` along the normal; the operator leans in over the
+    first ``human_force_ramp_s`` (lambda_sd scaled by min(1, t / ramp) in both terms).
+    ``operator = "impedance"``: the passive variant, the hand along the normal a spring
+    ``hand_stiffness_n_m`` preloaded to push lambda_sd at the desired point, and the damper
+    (no force integral)."""
+
+    kind: Literal["paper", "direct", "wave", "tdpa"] = "paper"
+    force: Literal["estimated", "measured"] = "estimated"
+    slave_pd: Literal["joint", "task"] = "joint"
+    kp_n_m: Pos = 2000.0
+    kd_ns_m: NonNeg = 40.0
+    wave_impedance_ns_m: Pos = 20.0
+    human_force_ki_per_s: NonNeg = 1.0
+    hand_damping_ns_m: NonNeg = 2.0
+    human_force_ramp_s: NonNeg = 0.5
+    operator: Literal["force", "impedance"] = "force"
+    hand_stiffness_n_m: Pos = 500.0
+
+    def __post_init__(self):
+        defaults = dict(zip(self.__struct_fields__, self.__struct_defaults__))
+        if self.kind == "paper":
+            for k in defaults:
+                _need(k == "kind" or getattr(self, k) == defaults[k], k,
+                      'not used by kind = "paper" (the paper\'s scheme has its own laws)')
+        elif self.kind != "wave":
+            _need(self.wave_impedance_ns_m == defaults["wave_impedance_ns_m"], "wave_impedance_ns_m",
+                  'only for kind = "wave"')
+        for k in ("kp_n_m", "kd_ns_m", "wave_impedance_ns_m", "human_force_ki_per_s", "hand_damping_ns_m",
+                  "human_force_ramp_s", "hand_stiffness_n_m"):
+            _finite([getattr(self, k)], k)
+
+
 class Scenario(_S, kw_only=True):
     run: Run = Run()
     arm: Arm
@@ -359,6 +406,7 @@ class Scenario(_S, kw_only=True):
     channel: Channels = Channels()
     safety: Safety = Safety()
     can: Can = Can()
+    scheme: Scheme = Scheme()
 
     def __post_init__(self):
         n = len(self.arm.lengths_m)

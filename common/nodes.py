@@ -26,11 +26,16 @@ LINKS = {
     "joint_command": ("slave/joint_command", schema.JOINT_COMMAND, "slave_to_plant"),
     "master_command": ("master/command", schema.MASTER_COMMAND, "master_to_slave"),
     "slave_feedback": ("slave/feedback", schema.SLAVE_FEEDBACK, "slave_to_master"),
+    # the non-paper schemes' links (``[scheme]``, docs/schemes.md)
+    "scheme_command": ("master/scheme_command", schema.SCHEME_COMMAND, "master_to_slave"),
+    "scheme_feedback": ("slave/scheme_feedback", schema.SCHEME_FEEDBACK, "slave_to_master"),
+    "force_sensor": ("plant/force_sensor", schema.FORCE_SENSOR, "plant_to_slave"),
 }
 NAMES = ("plant", "slave", "master")
 PEERS = {  # who produces each input of a node
     "joint_state": "plant", "joint_command": "slave", "master_command": "master",
-    "slave_feedback": "slave",
+    "slave_feedback": "slave", "scheme_command": "master", "scheme_feedback": "slave",
+    "force_sensor": "plant",
 }
 
 

@@ -102,7 +102,64 @@ class SlaveFeedback(NamedTuple):
 GROUND_TRUTH = _mt(5, "ground_truth", [("q_rad_0", 1e3), ("q_rad_1", 1e3), ("qd_rad_s_0", 1e5),
                                        ("qd_rad_s_1", 1e5), ("lambda_s_n", 1e7), ("phi_m", 1e3),
                                        ("contact", 1.0)])
-TYPES = {t.code: t for t in (JOINT_STATE, JOINT_COMMAND, MASTER_COMMAND, SLAVE_FEEDBACK, GROUND_TRUTH)}
+# The non-paper schemes (``[scheme] kind``, docs/schemes.md) use their own two messages on
+# their own keys, so the paper scheme's wire format above is unchanged.  wave_*: wave
+# variables u (master -> slave) and v (slave -> master) [sqrt(W)]; energy_in_j: the energy
+# the sender's port has put into the channel since t = 0 (TDPA's passivity observers).
+SCHEME_COMMAND = _mt(6, "scheme_command", [("x_m_m_0", 100.0), ("x_m_m_1", 100.0),
+                                           ("xd_m_m_s_0", 1e3), ("xd_m_m_s_1", 1e3),
+                                           ("lambda_sd_n", 1e5), ("wave_u_0", 1e5), ("wave_u_1", 1e5),
+                                           ("energy_in_j", 1e7)])
+SCHEME_FEEDBACK = _mt(7, "scheme_feedback", [("lambda_hat_n", 1e6), ("f_fb_n_0", 1e6), ("f_fb_n_1", 1e6),
+                                             ("jhat_0", 1.0 + 1e-9), ("jhat_1", 1.0 + 1e-9),
+                                             ("x_s_m_0", 100.0), ("x_s_m_1", 100.0),
+                                             ("xd_s_m_s_0", 1e3), ("xd_s_m_s_1", 1e3),
+                                             ("wave_v_0", 1e5), ("wave_v_1", 1e5),
+                                             ("energy_in_j", 1e7), ("slave_safe", 1.0)])
+# plant -> slave with ``[scheme] force = "measured"``: the contact force on the tip, lambda_s
+# times the true normal, at the start of the previous tick (a force sensor) [N]
+FORCE_SENSOR = _mt(8, "force_sensor", [("f_n_0", 1e7), ("f_n_1", 1e7)])
+
+
+class SchemeCommand(NamedTuple):
+    """master -> slave of a non-paper scheme (wire: SCHEME_COMMAND)."""
+    x_m: tuple[float, float]   # master tip position [m]
+    xd_m: tuple[float, float]  # master tip velocity [m/s]
+    lambda_sd: float           # desired contact force [N] (recorded; the slave does not use it)
+    wave: tuple[float, float] = (0.0, 0.0)   # wave variable u_m [sqrt(W)]
+    energy_in: float = 0.0     # energy into the channel at the master port since t = 0 [J]
+
+    def values(self) -> tuple[float, ...]:
+        return self.x_m + self.xd_m + (self.lambda_sd,) + self.wave + (self.energy_in,)
+
+    @classmethod
+    def from_values(cls, v) -> SchemeCommand:
+        return cls((v[0], v[1]), (v[2], v[3]), v[4], (v[5], v[6]), v[7])
+
+
+class SchemeFeedback(NamedTuple):
+    """slave -> master of a non-paper scheme (wire: SCHEME_FEEDBACK)."""
+    lambda_hat: float          # the observer's contact force estimate (18) [N]
+    f: tuple[float, float]     # the force fed back: environment force on the slave tip [N]
+    jhat: tuple[float, float]  # estimated unit surface normal (19)
+    x_s: tuple[float, float]   # slave tip position [m]
+    xd_s: tuple[float, float]  # slave tip velocity from the observer [m/s]
+    wave: tuple[float, float] = (0.0, 0.0)   # wave variable v_s [sqrt(W)]
+    energy_in: float = 0.0     # energy into the channel at the slave port since t = 0 [J]
+    slave_safe: float = 0.0
+
+    def values(self) -> tuple[float, ...]:
+        return ((self.lambda_hat,) + self.f + self.jhat + self.x_s + self.xd_s + self.wave
+                + (self.energy_in, self.slave_safe))
+
+    @classmethod
+    def from_values(cls, v) -> SchemeFeedback:
+        return cls(v[0], (v[1], v[2]), (v[3], v[4]), (v[5], v[6]), (v[7], v[8]), (v[9], v[10]),
+                   v[11], v[12])
+
+
+TYPES = {t.code: t for t in (JOINT_STATE, JOINT_COMMAND, MASTER_COMMAND, SLAVE_FEEDBACK, GROUND_TRUTH,
+                             SCHEME_COMMAND, SCHEME_FEEDBACK, FORCE_SENSOR)}
 
 
 class Decoded(NamedTuple):

@@ -100,6 +100,9 @@ STREAMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "slave/joint_command": ("slave", ("plant",)),
     "master/command": ("master", ("slave",)),
     "slave/feedback": ("slave", ("master",)),
+    "master/scheme_command": ("master", ("slave",)),
+    "slave/scheme_feedback": ("slave", ("master",)),
+    "plant/force_sensor": ("plant", ("slave",)),
 }
 OBSERVER_SUBSCRIBES = (CTL_KEY, "status/**")
 #: usrpwd mode: processes that never connect (they only accept, so they always know the

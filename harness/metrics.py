@@ -4,6 +4,8 @@ Errors are taken over t >= ``settle_s`` (1 s) unless stated: position |x_s - x_m
 |lambda_s - lambda_sd|, force estimate |lambda_hat - lambda_s|, transparency
 |lambda_v - lambda_s|; the gradient error is the angle between the estimated and the true
 unit normal at the slave tip.  The contact metrics use the same window (``compute``).
+``channel_energy_min_j`` / ``_final_j``: the minimum over the whole run and the final value
+of the net energy the communication channel has absorbed since t = 0 (``common.schemes``).
 """
 from __future__ import annotations
 
@@ -75,6 +77,16 @@ def compute(a: dict, period_s: float, settle_s: float = 1.0) -> dict:
         "sim_time_s": float(len(t) * period_s),
         "settle_s": settle_s,
     }
+    # the channel energy (common.schemes: the passivity observer's value for every scheme),
+    # from t = 0: min < 0 means the communication channel generated energy
+    try:
+        from common.schemes import channel_energy
+        with np.errstate(all="ignore"):
+            E = channel_energy(a, period_s)
+        out["channel_energy_min_j"] = float(np.min(E)) if len(E) else float("nan")
+        out["channel_energy_final_j"] = float(E[-1]) if len(E) else float("nan")
+    except KeyError:              # a record without the columns it needs
+        out["channel_energy_min_j"] = out["channel_energy_final_j"] = float("nan")
     if not m.any():
         dur = len(t) * period_s
         out["metrics_note"] = (f"run of {dur:g} s ({len(t)} ticks) is shorter than the {settle_s:g} s "

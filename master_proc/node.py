@@ -15,6 +15,7 @@ from common.nodes import InputSpec, Node
 from common.schema import SlaveFeedback
 
 from .physical import make_master
+from .schemes import SchemeMaster
 
 
 class MasterNode(Node):
@@ -22,10 +23,18 @@ class MasterNode(Node):
     outputs = ("master_command",)
 
     def __init__(self, sc):
-        self.sc, self.m = sc, make_master(sc)
+        paper = sc.scheme.kind == "paper"          # else the non-paper schemes (docs/schemes.md)
+        self.sc, self.m = sc, make_master(sc) if paper else SchemeMaster.from_scenario(sc)
         ic = initial_conditions(sc)
         self.state = self.m.initial(ic.q0, ic.x0)
-        self.inputs = (InputSpec("slave_feedback", sc.links.slave_to_master, ic.slave_feedback.values(), 1),)
+        fb0 = ic.slave_feedback
+        self._fb, self._Fb = "slave_feedback", SlaveFeedback
+        if not paper:
+            self._fb, self._Fb = "scheme_feedback", self.m.feedback_type
+            fb0 = self._Fb(fb0.lambda_hat, (0.0, 0.0), fb0.jhat, fb0.x_s, fb0.xd_s)
+            self.outputs = ("scheme_command",)
+        self._paper = paper
+        self.inputs = (InputSpec(self._fb, sc.links.slave_to_master, fb0.values(), 1),)
         self.N = sc.run.ticks
         self.first, self.last = 0, self.N
         self.dt = sc.run.period_s
@@ -33,20 +42,24 @@ class MasterNode(Node):
         self._lag = 1 + self.inputs[0].delay
 
     def needed(self, k):
-        return {"slave_feedback": k - self._lag} if k >= 1 else {}
+        return {self._fb: k - self._lag} if k >= 1 else {}
 
     def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
-            fb = SlaveFeedback.from_values(inputs["slave_feedback"])
-            age = ages["slave_feedback"]
+            fb = self._Fb.from_values(inputs[self._fb])
+            age = ages[self._fb]
             tmo = self.tmo
             # no feedback, or the slave in its safe state: stop rendering force
             render = not (tmo and age >= tmo) and not fb.slave_safe > 0.5
-            self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
+            if self._paper:
+                self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
+            else:
+                self.state, diag = self.m.step(self.state, fb, k - 1, render=render,
+                                               stamp=k - self._lag - age)
             self.rendering = render
             row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
-        out = {"master_command": self.m.output(self.state, k).values()} if k < self.N else {}
+        out = {self.outputs[0]: self.m.output(self.state, k).values()} if k < self.N else {}
         return self.guard(k, out), row
 
     rendering = True

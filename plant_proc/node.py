@@ -30,6 +30,11 @@ class PlantNode(Node):
         self.dt = sc.run.period_s
         self.sf = sc.safety
         self._lag = 1 + self.inputs[0].delay
+        # [scheme] force = "measured": a force sensor, lambda_s times the true normal at the
+        # start of the last tick, published with each joint state (docs/schemes.md)
+        if sc.scheme.kind != "paper" and sc.scheme.force == "measured":
+            self.outputs = ("joint_state", "force_sensor")
+        self._force = (0.0, 0.0)
 
     def needed(self, k):
         return {"joint_command": k - self._lag} if k >= 1 else {}
@@ -58,9 +63,13 @@ class PlantNode(Node):
                 tau = inputs["joint_command"]
             tau = clamp_torque(tau, sf.tau_max_nm)          # drive saturation
             self.state, truth = self.p.step(self.state, tau)
+            lam, nx, ny = truth[6], truth[9], truth[10]
+            self._force = (lam * nx, lam * ny)
             row = (k - 1, (k - 1) * self.dt) + truth + tau + (1.0 if self.safe else 0.0, float(age))
         out = ({"joint_state": self.p.measure(self.state) + (1.0 if self.safe else 0.0,)}
                if k < self.N else {})
+        if k < self.N and len(self.outputs) > 1:
+            out["force_sensor"] = self._force
         return self.guard(k, out), row
 
     def columns(self):

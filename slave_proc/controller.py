@@ -19,14 +19,13 @@ integrals and the last good q_sd (kept when x_m is out of reach).
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 from common.linalg import Vec
 from common.schema import MasterCommand, SlaveFeedback
 
 from .estimator import GradientEstimator
-from .observer import GPIObserver, ObserverState
+from .observer import GPIObserver, ObserverState, force_estimate2, observer_columns
 
 
 class SlaveState(NamedTuple):
@@ -72,13 +71,7 @@ class SlaveController:
         q0, q1 = q
         w0, w1 = obs.q2hat
         H00, H01, H11, N0, N1, xs, ys, J00, J01, J10, J11, _, _ = arm.terms2(q0, q1, w0, w1)
-        z0, z1 = obs.z[0]
-        # (18): f = J^-T H zhat_1, lambda_hat = |f|
-        hz0, hz1 = H00 * z0 + H01 * z1, H01 * z0 + H11 * z1
-        detJ = J00 * J11 - J01 * J10
-        fx = (J11 * hz0 - J10 * hz1) / detJ
-        fy = (J00 * hz1 - J01 * hz0) / detJ
-        lam_hat = math.sqrt(fx * fx + fy * fy)
+        fx, fy, lam_hat = force_estimate2(H00, H01, H11, J00, J01, J10, J11, obs.z[0])   # (18)
         jx, jy = st.jhat
         js0, js1 = jx * J00 + jy * J10, jx * J01 + jy * J11                  # (21)
         jj = js0 * js0 + js1 * js1
@@ -118,11 +111,8 @@ class SlaveController:
         return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tau, fb, diag
 
     def diag_columns(self) -> list[str]:
-        n, p = self.n, self.obs.p
-        cols = [f"q_meas_rad_{i}" for i in range(n)] + [f"qhat_rad_{i}" for i in range(n)]
-        cols += [f"q2hat_rad_s_{i}" for i in range(n)]
-        for j in range(p):
-            cols += [f"zhat{j + 1}_{i}" for i in range(n)]
+        n = self.n
+        cols = observer_columns(n, self.obs.p)
         cols += ["lambda_hat_n", "f_hat_n_0", "f_hat_n_1", "jhat_0", "jhat_1"]
         cols += [f"tau_s_nm_{i}" for i in range(n)] + [f"q_sd_rad_{i}" for i in range(n)]
         cols += [f"e_s_rad_{i}" for i in range(n)]

@@ -23,6 +23,7 @@ from common.nodes import InputSpec, Node, clamp_torque
 from common.schema import MasterCommand
 
 from .controller import SlaveController
+from .schemes import SchemeSlave
 
 
 class SlaveNode(Node):
@@ -30,19 +31,32 @@ class SlaveNode(Node):
     outputs = ("joint_command", "slave_feedback")
 
     def __init__(self, sc):
-        self.sc, self.c = sc, SlaveController.from_scenario(sc)
+        paper = sc.scheme.kind == "paper"          # else the non-paper schemes (docs/schemes.md)
+        self.sc, self.c = sc, (SlaveController if paper else SchemeSlave).from_scenario(sc)
         ic = initial_conditions(sc)
         self.state = self.c.initial(ic.q0, ic.jhat0)
         L = sc.links
+        cmd0 = ic.master_command
+        self._cmd, self._fb = ("master_command", "slave_feedback") if paper else ("scheme_command", "scheme_feedback")
+        self._Cmd = MasterCommand if paper else self.c.command_type
+        if not paper:
+            cmd0 = self.c.command_type(cmd0.x_m, cmd0.xd_m, cmd0.lambda_sd)
+        self.outputs = ("joint_command", self._fb)
         self.inputs = (InputSpec("joint_state", L.plant_to_slave, tuple(ic.joint_state) + (0.0,), 0),
-                       InputSpec("master_command", L.master_to_slave, ic.master_command.values(), 0))
+                       InputSpec(self._cmd, L.master_to_slave, cmd0.values(), 0))
+        self._sensor = not paper and sc.scheme.force == "measured"
+        if self._sensor:
+            self.inputs += (InputSpec("force_sensor", L.plant_to_slave, (0.0, 0.0), 0),)
         self.first, self.last = 0, sc.run.ticks - 1
         self.dt = sc.run.period_s
         self.sf = sc.safety
         self._dq, self._dm = self.inputs[0].delay, self.inputs[1].delay
 
     def needed(self, k):
-        return {"joint_state": k - self._dq, "master_command": k - self._dm}
+        need = {"joint_state": k - self._dq, self._cmd: k - self._dm}
+        if self._sensor:
+            need["force_sensor"] = k - self._dq
+        return need
 
     hold = None           # (x, y, lambda_sd, tick) while the master is silent
     stopped = ""          # protective stop reason (latched for the rest of the run)
@@ -54,9 +68,9 @@ class SlaveNode(Node):
 
     def tick(self, k, inputs, ages):
         sf = self.sf
-        mc = MasterCommand.from_values(inputs["master_command"])
+        mc = self._Cmd.from_values(inputs[self._cmd])
         q = inputs["joint_state"]
-        age_m, age_q = ages["master_command"], ages["joint_state"]
+        age_m, age_q = ages[self._cmd], ages["joint_state"]
         no_state = bool(sf.slave_state_timeout_ticks) and age_q >= sf.slave_state_timeout_ticks
         braked = q[2] > 0.5
         # anti-windup: while the plant reports its brake, the joint state is stale or the
@@ -71,17 +85,23 @@ class SlaveNode(Node):
             fbv = fbv[:-1] + (1.0,)          # the same values, flagged: the master stops rendering
             status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
                       1.0 if self.stopped else 0.0, float(age_q), float(age_m), 1.0)
-            return {"slave_feedback": fbv}, (k, k * self.dt) + diag + status
+            return {self._fb: fbv}, (k, k * self.dt) + diag + status
         self.frozen_since = -1
         if sf.slave_master_timeout_ticks and age_m >= sf.slave_master_timeout_ticks:
             if self.hold is None:             # hold the slave's pose, ramp the force to zero
                 self.hold = (self.c.arm.fk(q[:2]), mc.lambda_sd, k)
             x_h, f0, k0 = self.hold
             r = max(0.0, 1.0 - (k - k0) * self.dt / sf.slave_force_ramp_s)
-            mc = MasterCommand(x_h, (0.0, 0.0), f0 * r)
+            mc = MasterCommand(x_h, (0.0, 0.0), f0 * r) if self._Cmd is MasterCommand else \
+                self.c.hold_command(x_h, f0 * r)
         else:
             self.hold = None
-        self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]), mc)
+        if self._Cmd is MasterCommand:
+            self.state, tau, fb, diag = self.c.step(self.state, (q[0], q[1]), mc)
+        else:
+            self.state, tau, fb, diag = self.c.step(
+                self.state, (q[0], q[1]), mc, k - self._dm - age_m,
+                inputs["force_sensor"] if self._sensor else None)
         if not self.stopped:
             w0, w1 = self.state.obs.q2hat
             vmax = sf.speed_max_rad_s
@@ -91,11 +111,11 @@ class SlaveNode(Node):
                 self.stopped = f"joint speed estimate above {vmax:g} rad/s"
         tau = clamp_torque(tau, sf.tau_max_nm)
         fbv = fb.values()
-        outs = {"slave_feedback": fbv}
+        outs = {self._fb: fbv}
         if not (no_state or self.stopped):    # no joint state / protective stop: stop commanding;
             outs["joint_command"] = tau       # the drives' watchdog brakes on their own speed
         outs = self.guard(k, outs)
-        if "slave_feedback" in outs:
+        if self._fb in outs:
             self._last = (fbv, diag)
         status = (1.0 if self.hold is not None else 0.0, 1.0 if no_state else 0.0,
                   1.0 if self.stopped else 0.0, float(age_q), float(age_m), 0.0)

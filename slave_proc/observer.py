@@ -19,6 +19,7 @@ with qtilde = q - qhat.  For the linear error dynamics this maps the continuous 
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 from common.linalg import Vec, solve
@@ -81,3 +82,24 @@ def force_estimate(J, H, z1) -> tuple[float, Vec]:
     hz = tuple(sum(h * z for h, z in zip(row, z1)) for row in H)
     f = solve(tuple(zip(*J)), hz)
     return (f[0] * f[0] + f[1] * f[1]) ** 0.5, f
+
+
+def force_estimate2(H00, H01, H11, J00, J01, J10, J11, z1) -> tuple[float, float, float]:
+    """(18) for two joints, written out: f = J^-T H zhat_1 [N] and lambda_hat = ||f||;
+    returns (f_x, f_y, lambda_hat)."""
+    z0, z1_ = z1
+    hz0, hz1 = H00 * z0 + H01 * z1_, H01 * z0 + H11 * z1_
+    detJ = J00 * J11 - J01 * J10
+    fx = (J11 * hz0 - J10 * hz1) / detJ
+    fy = (J00 * hz1 - J01 * hz0) / detJ
+    return fx, fy, math.sqrt(fx * fx + fy * fy)
+
+
+def observer_columns(n: int, p: int) -> list[str]:
+    """Record columns of the measured q and the observer's state (the slave cores' first
+    columns): q_meas, qhat, q2hat, zhat1 .. zhat_p, each per joint."""
+    cols = [f"q_meas_rad_{i}" for i in range(n)] + [f"qhat_rad_{i}" for i in range(n)]
+    cols += [f"q2hat_rad_s_{i}" for i in range(n)]
+    for j in range(p):
+        cols += [f"zhat{j + 1}_{i}" for i in range(n)]
+    return cols

@@ -213,6 +213,13 @@ def test_acl_shape():
 # --------------------------------------------------------------------------- user/password
 
 
+def _scheme_readers(b):
+    """Subscribers of the streams the tests do not read themselves (the non-paper schemes'),
+    declared by their readers: each stream then has a matching subscriber."""
+    paper = ("plant/joint_state", "slave/joint_command", "master/command", "slave/feedback")
+    return [b[r[0]].subscriber(k, depth=16) for k, (_o, r) in security.STREAMS.items() if k not in paper]
+
+
 def test_rogue_publishers_never_reach_the_plant_usrpwd(short_tmp, sessions):
     run = _run_id("u")
     sec = security.create(run, short_tmp, extra_users=("intruder",))
@@ -225,6 +232,7 @@ def test_rogue_publishers_never_reach_the_plant_usrpwd(short_tmp, sessions):
     state = b["slave"].subscriber("plant/joint_state", depth=4096)
     mcmd = b["slave"].subscriber("master/command", depth=4096)
     fb = b["master"].subscriber("slave/feedback", depth=4096)
+    extra = _scheme_readers(b)  # noqa: F841 - the other schemes' streams are allowed too
     legit = {k: b[o].publisher(k) for k, (o, _r) in security.STREAMS.items()}
     for k in legit:
         assert b[security.STREAMS[k][0]].wait_matching(k, WAIT_S), k
@@ -386,6 +394,7 @@ def test_rogue_publishers_never_reach_the_plant_tls(short_tmp, sessions):
     state = b["slave"].subscriber("plant/joint_state", depth=4096)
     mcmd = b["slave"].subscriber("master/command", depth=4096)
     fb = b["master"].subscriber("slave/feedback", depth=4096)
+    extra = _scheme_readers(b)  # noqa: F841
     for k, (o, _r) in security.STREAMS.items():
         assert b[o].wait_matching(k, WAIT_S), k
     rogues = {

@@ -120,7 +120,8 @@ def test_wire_doc_states_the_header_and_contiguous_layouts(wire):
     assert "BLAKE2b (digest size 8) of the UTF-8 run id, read as a little-endian u64" in text
     assert "Little-endian, no padding" in text
     assert set(wire["messages"]) == {"plant/joint_state", "slave/joint_command", "master/command",
-                                     "slave/feedback"}
+                                     "slave/feedback", "master/scheme_command",
+                                     "slave/scheme_feedback", "plant/force_sensor"}
     for key, m in wire["messages"].items():
         assert m["fields"], key
         for i, f in enumerate(m["fields"]):
