@@ -17,9 +17,18 @@ the master's distance from its virtual surface, and the checks below; then a sta
 * ``degraded``: finite and in contact, but an error above the paper-level ``BOUNDS``;
 * ``ok``.
 
-Writes ``study.json`` (every run, a per-master summary: where each status first appears)
-and ``delay_study.png`` (force tracking, position tracking and transparency errors against
-delay, log y, one line per master, markers for lost-contact and diverged runs).
+``--schemes paper,direct,wave,tdpa`` (docs/schemes.md) runs each bilateral scheme of
+``[scheme] kind`` on the same scenario: the paper's scheme once per master (default: the
+scenario's ``master.kind``), each other scheme once per delay (its own master device),
+``--force measured`` giving those the plant's true contact force instead of the observer's.
+Without ``--schemes`` the study is the paper scheme's, as before.
+
+Writes ``study.json`` (every run; ``rows``: one line per run with the scheme, the delay,
+``stable`` (finite, in contact, no protective stop: status ok or degraded) and the headline
+errors and ``channel_energy_min_j``; a summary per line of the figure: where each status
+first appears) and ``delay_study.png`` (force tracking, position tracking and transparency
+errors against delay, log y, one line per master or scheme, markers for lost-contact and
+diverged runs).
 """
 from __future__ import annotations
 
@@ -36,11 +45,14 @@ from common.config import DEFAULT_SCENARIO
 DEFAULT_DELAYS = "0,5,10,20,50,100,200"
 DEFAULT_MASTERS = "ideal,physical"
 MASTERS = ("ideal", "physical", "literal")
+SCHEMES = ("paper", "direct", "wave", "tdpa")
 # Paper-level bounds (README: the figures the paper's Section 4 reaches) -> "degraded".
 BOUNDS = {"pos_err_rms_mm": 0.1, "force_err_rms_n": 0.5, "transparency_err_rms_n": 0.5}
 FORCE_BLOWUP_N = 100.0          # force error above this: diverged (lambda_sd <= 60 N)
 FINITE_COLUMNS = ("x_m_m_0", "x_m_m_1", "lambda_v_n", "x_s_m_0", "x_s_m_1", "lambda_s_n",
                   "lambda_hat_n", "q_m_rad_0", "q_m_rad_1")
+ROW_METRICS = ("force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm", "channel_energy_min_j")
+ROW_KEYS = ("scheme", "master", "label", "force", "delay_ticks", "stable", "status") + ROW_METRICS
 REFERENCE_NOTE = ("in-process reference runs (harness.sim.run_reference): equal bit for bit to "
                   "the lock-step three-process run of the same scenario")
 
@@ -49,9 +61,14 @@ def add_arguments(p) -> None:
     """The arguments of ``teleop study delay`` (all optional)."""
     p.add_argument("--delays", default=DEFAULT_DELAYS,
                    help=f"delays in ticks, each way, comma-separated (default {DEFAULT_DELAYS})")
-    p.add_argument("--master", default=DEFAULT_MASTERS,
-                   help="masters, comma-separated: ideal, physical, literal, or all "
-                        f"(default {DEFAULT_MASTERS})")
+    p.add_argument("--master", default=None,
+                   help="masters of the paper scheme, comma-separated: ideal, physical, literal, or "
+                        f"all (default {DEFAULT_MASTERS}; with --schemes the scenario's master.kind)")
+    p.add_argument("--schemes", default=None,
+                   help="bilateral schemes, comma-separated: paper, direct, wave, tdpa, or all "
+                        "(default: paper only, the study as without this option)")
+    p.add_argument("--force", choices=["estimated", "measured"], default="estimated",
+                   help="the force the non-paper schemes feed back (default estimated: the observer's)")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
                    help="Bernoulli loss probability on both master links (default 0)")
     p.add_argument("--seed", type=int, default=1, help="channel seed (default 1)")
@@ -76,24 +93,41 @@ def parse_delays(text) -> list[int]:
     return sorted(set(vals))
 
 
-def parse_masters(text) -> list[str]:
+def _parse_choices(text, choices, option: str) -> list[str]:
+    """A comma-separated list (or a list) of ``choices`` or "all", in order, duplicates
+    dropped; a ValueError naming ``option`` otherwise."""
     if isinstance(text, (list, tuple)):
         vals = list(text)
     else:
         vals = [v.strip() for v in str(text).split(",") if v.strip()]
     if vals == ["all"]:
-        vals = list(MASTERS)
-    bad = [v for v in vals if v not in MASTERS]
+        vals = list(choices)
+    bad = [v for v in vals if v not in choices]
     if not vals or bad:
-        raise ValueError(f"--master: choose from {', '.join(MASTERS)} or all, got {text!r}")
+        raise ValueError(f"{option}: choose from {', '.join(choices)} or all, got {text!r}")
     return list(dict.fromkeys(vals))
 
 
-def scenario_for(base, master: str, delay: int, loss: float = 0.0, seed: int = 1):
-    """The base scenario with ``master.kind``, both master link delays and the loss."""
+def parse_masters(text) -> list[str]:
+    return _parse_choices(text, MASTERS, "--master")
+
+
+def parse_schemes(text) -> list[str]:
+    return _parse_choices(text, SCHEMES, "--schemes")
+
+
+def scenario_for(base, master: str, delay: int, loss: float = 0.0, seed: int = 1,
+                 scheme: str = "paper", force: str = "estimated"):
+    """The base scenario with ``master.kind``, both master link delays and the loss; for a
+    non-paper ``scheme``, ``[scheme] kind`` and ``force`` (``master`` is then unused)."""
     import msgspec
 
     from common import config
+    sch = base.scheme
+    if scheme != "paper":
+        sch = msgspec.structs.replace(base.scheme, kind=scheme, force=force)
+    elif base.scheme.kind != "paper":
+        sch = config.Scheme()
     m = msgspec.structs.replace(base.master, kind=master)
     links = msgspec.structs.replace(base.links, master_to_slave=delay, slave_to_master=delay)
     ch = base.channel
@@ -102,8 +136,9 @@ def scenario_for(base, master: str, delay: int, loss: float = 0.0, seed: int = 1
         ch = msgspec.structs.replace(
             ch, master_to_slave=msgspec.structs.replace(ch.master_to_slave, seed=seed, loss=lo),
             slave_to_master=msgspec.structs.replace(ch.slave_to_master, seed=seed, loss=lo))
-    name = f"{base.run.name}-{master}-d{delay}" + (f"-loss{loss:g}" if loss > 0 else "")
-    return config.replace(base, master=m, links=links, channel=ch,
+    who = master if scheme == "paper" else scheme + ("-measured" if force == "measured" else "")
+    name = f"{base.run.name}-{who}-d{delay}" + (f"-loss{loss:g}" if loss > 0 else "")
+    return config.replace(base, master=m, links=links, channel=ch, scheme=sch,
                           run=msgspec.structs.replace(base.run, name=name))
 
 
@@ -169,7 +204,8 @@ def classify(metrics: dict | None, checks: dict | None, error: str | None) -> tu
 
 KEEP = ("pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n",
         "force_est_err_rms_n", "transparency_err_rms_n", "grad_angle_err_max_after_settle_deg",
-        "contact_force_min_n", "contact_lost_ticks", "ticks")
+        "contact_force_min_n", "contact_lost_ticks", "ticks", "channel_energy_min_j",
+        "channel_energy_final_j")
 
 
 def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
@@ -204,10 +240,16 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
             "wall_time_s": time.perf_counter() - t0}
 
 
+def _label(r: dict) -> str:
+    """The line of the figure and the summary a run belongs to: its master for the paper
+    scheme, else its scheme (with ``-measured`` for the measured force)."""
+    return r.get("label", r["master"])
+
+
 def _summary(runs: list[dict], masters: list[str]) -> dict:
     out = {}
     for mk in masters:
-        rs = sorted((r for r in runs if r["master"] == mk), key=lambda r: r["delay_ticks"])
+        rs = sorted((r for r in runs if _label(r) == mk), key=lambda r: r["delay_ticks"])
         s = {"ok_up_to_ticks": None, "first_degraded_ticks": {}, "first_lost_contact_ticks": None,
              "first_diverged_ticks": None, "stops_working_ticks": None}
         for r in rs:
@@ -228,7 +270,8 @@ def _summary(runs: list[dict], masters: list[str]) -> dict:
 
 def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                 ticks: int | None = None, jobs: int = 1, progress: bool = True,
-                keep_records: bool = False, scenario_path: str | None = None) -> dict:
+                keep_records: bool = False, scenario_path: str | None = None,
+                schemes: list[str] | None = None, force: str = "estimated") -> dict:
     """Run the sweep, write ``study.json`` and ``delay_study.png`` in ``out``; return the
     study dictionary."""
     from common import config
@@ -240,10 +283,16 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
     out.mkdir(parents=True, exist_ok=True)
     dt = sc.run.period_s
     jobs_list = []
-    for mk in masters:
+    lines = []            # (scheme, master, label): one line of the figure each
+    for sch in schemes or ["paper"]:
+        if sch == "paper":
+            lines += [("paper", mk, mk) for mk in masters]
+        else:
+            lines.append((sch, None, sch + ("-measured" if force == "measured" else "")))
+    for sch, mk, label in lines:
         for d in delays:
-            s = scenario_for(sc, mk, d, loss, seed)
-            jobs_list.append((mk, d, config.to_dict(s), str(out / "runs" / f"{mk}_d{d:05d}")))
+            s = scenario_for(sc, mk or sc.master.kind, d, loss, seed, sch, force)
+            jobs_list.append((label, d, config.to_dict(s), str(out / "runs" / f"{label}_d{d:05d}"), sch, mk))
     t0 = time.perf_counter()
     results: dict[int, dict] = {}
     bar = None
@@ -275,12 +324,18 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
     if bar is not None:
         bar.close()
     runs = []
-    for i, (mk, d, _, rdir) in enumerate(jobs_list):
+    for i, (label, d, _, rdir, sch, mk) in enumerate(jobs_list):
         r = results[i]
-        runs.append({"master": mk, "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt,
-                     "status": r["status"], "reason": r["reason"], "metrics": r["metrics"],
-                     "checks": r["checks"], "wall_time_s": r["wall_time_s"],
-                     "run_dir": str(Path(rdir).relative_to(out))})
+        m = r["metrics"]
+        run = {"master": mk, "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt,
+               "status": r["status"], "reason": r["reason"], "metrics": m,
+               "checks": r["checks"], "wall_time_s": r["wall_time_s"],
+               "run_dir": str(Path(rdir).relative_to(out)), "scheme": sch,
+               "stable": r["status"] in ("ok", "degraded")}
+        if sch != "paper":
+            run["label"], run["force"] = label, force
+        run.update({k: m.get(k) for k in ROW_METRICS})
+        runs.append(run)
     study = {
         "study": "delay",
         "mode": "reference",
@@ -293,10 +348,13 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                  "links": ["master_to_slave", "slave_to_master"]} if loss > 0 else {"kind": "none"},
         "delays_ticks": list(delays),
         "masters": list(masters),
+        "schemes": list(schemes or ["paper"]),
+        "lines": [label for _, _, label in lines],
         "bounds": dict(BOUNDS),
         "force_blowup_n": FORCE_BLOWUP_N,
         "runs": runs,
-        "summary": _summary(runs, masters),
+        "rows": [{k: r.get(k) for k in ROW_KEYS} for r in runs],
+        "summary": _summary(runs, [label for _, _, label in lines]),
         "wall_time_s": time.perf_counter() - t0,
     }
     (out / "study.json").write_text(json.dumps(study, indent=1))
@@ -304,8 +362,12 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
     return study
 
 
-COLORS = {"ideal": "tab:blue", "physical": "tab:orange", "literal": "tab:red"}
-STYLES = {"ideal": ("o", "-"), "physical": ("s", "--"), "literal": ("^", "-.")}
+COLORS = {"ideal": "tab:blue", "physical": "tab:orange", "literal": "tab:red", "direct": "tab:green",
+          "wave": "tab:purple", "tdpa": "tab:brown", "direct-measured": "tab:olive",
+          "wave-measured": "tab:pink", "tdpa-measured": "tab:gray"}
+STYLES = {"ideal": ("o", "-"), "physical": ("s", "--"), "literal": ("^", "-."), "direct": ("v", "-"),
+          "wave": ("P", "--"), "tdpa": ("*", "-."), "direct-measured": ("v", ":"),
+          "wave-measured": ("P", ":"), "tdpa-measured": ("*", ":")}
 PANELS = (("force_err_rms_n", "force tracking error rms |λ_s − λ_sd| [N]"),
           ("pos_err_rms_mm", "position tracking error rms ‖x_s − x_m‖ [mm]"),
           ("transparency_err_rms_n", "transparency error rms |λ_v − λ_s| [N]"))
@@ -322,7 +384,7 @@ def plot(study: dict, path) -> None:
     from matplotlib.lines import Line2D
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), constrained_layout=True)
     delays = study["delays_ticks"]
-    masters = study["masters"]
+    masters = study.get("lines", study["masters"])
     pos = [d for d in delays if d > 0]
     for ax, (key, label) in zip(axes, PANELS):
         good = [r["metrics"].get(key) for r in study["runs"] if r["status"] != "diverged"]
@@ -332,7 +394,7 @@ def plot(study: dict, path) -> None:
         top = max(good) * 10 if good else 1e3
         bottom = min(good) / 3 if good else 1e-3
         for im, mk in enumerate(masters):
-            rs = sorted((r for r in study["runs"] if r["master"] == mk), key=lambda r: r["delay_ticks"])
+            rs = sorted((r for r in study["runs"] if _label(r) == mk), key=lambda r: r["delay_ticks"])
             x = np.array([r["delay_ticks"] for r in rs], dtype=float)
             y = np.array([np.nan if r["status"] == "diverged" or r["metrics"].get(key) is None
                           else r["metrics"][key] for r in rs], dtype=float)
@@ -362,7 +424,8 @@ def plot(study: dict, path) -> None:
         ax.set_title(label, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)
     handles = [Line2D([], [], color=COLORS.get(mk), marker=STYLES.get(mk, ("o", "-"))[0],
-                      ls=STYLES.get(mk, ("o", "-"))[1], label=f"{mk} master") for mk in masters]
+                      ls=STYLES.get(mk, ("o", "-"))[1], label=f"{mk} master" if mk in MASTERS else mk)
+               for mk in masters]
     handles += [Line2D([], [], ls=":", color="0.3", label="‖x_s − x_m received‖ (without the lag)"),
                 Line2D([], [], ls="none", marker="D", mfc="none", mec="k", ms=9, label="lost contact"),
                 Line2D([], [], ls="none", marker="X", color="0.5", mec="k", ms=9,
@@ -379,14 +442,14 @@ def plot(study: dict, path) -> None:
 
 def _print_summary(study: dict) -> None:
     print(f"delay study ({study['note']})")
-    print(f"{'master':9s} {'delay':>6s} {'status':13s} {'force rms':>10s} {'pos rms':>9s} "
-          f"{'pos/cmd':>8s} {'transp rms':>10s}")
+    print(f"{'line':15s} {'delay':>6s} {'status':13s} {'force rms':>10s} {'pos rms':>9s} "
+          f"{'pos/cmd':>8s} {'transp rms':>10s} {'E_ch min':>9s}")
     for r in study["runs"]:
         m, c = r["metrics"], r["checks"]
         f = lambda v: "-" if v is None else f"{v:.3g}"   # noqa: E731
-        print(f"{r['master']:9s} {r['delay_ticks']:6d} {r['status']:13s} {f(m.get('force_err_rms_n')):>10s} "
+        print(f"{_label(r):15s} {r['delay_ticks']:6d} {r['status']:13s} {f(m.get('force_err_rms_n')):>10s} "
               f"{f(m.get('pos_err_rms_mm')):>9s} {f(c.get('pos_cmd_err_rms_mm')):>8s} "
-              f"{f(m.get('transparency_err_rms_n')):>10s}")
+              f"{f(m.get('transparency_err_rms_n')):>10s} {f(m.get('channel_energy_min_j')):>9s}")
     for mk, s in study["summary"].items():
         print(f"{mk}: within the bounds up to {s['ok_up_to_ticks']} ticks; each bound first exceeded "
               f"at {s['first_degraded_ticks']}; stops working (lost contact or diverged) from "
@@ -406,11 +469,17 @@ def main(args) -> int:
     scenario_path = str(g("scenario", DEFAULT_SCENARIO))
     sc = config.load(scenario_path)
     delays = parse_delays(g("delays", DEFAULT_DELAYS))
-    masters = parse_masters(g("master", DEFAULT_MASTERS))
+    schemes = parse_schemes(g("schemes")) if g("schemes") is not None else None
+    # with --schemes one paper line (the scenario's master) unless --master says otherwise
+    masters = parse_masters(g("master", sc.master.kind if schemes else DEFAULT_MASTERS))
+    force = g("force", "estimated")
+    if force not in ("estimated", "measured"):
+        raise ValueError(f"--force: estimated or measured, got {force!r}")
     out = Path(g("out", "runs/delay-study"))
     study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
                         ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
-                        keep_records=bool(g("keep_records", False)), scenario_path=scenario_path)
+                        keep_records=bool(g("keep_records", False)), scenario_path=scenario_path,
+                        schemes=schemes, force=force)
     _print_summary(study)
     print(f"wrote {out / 'study.json'} and {out / 'delay_study.png'} ({study['wall_time_s']:.1f} s)")
     return 0
