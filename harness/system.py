@@ -40,6 +40,12 @@ class System:
 
 
 def build(sc) -> System:
+    """The cores of ``sc``: those of its ``[scheme]`` (docs/schemes.md) when not the paper's."""
     ic = initial_conditions(sc)
+    if sc.scheme.kind != "paper":
+        from master_proc.schemes import SchemeMaster
+        from slave_proc.schemes import SchemeSlave
+        return System(sc, ContactPlant.from_scenario(sc), SchemeSlave.from_scenario(sc),
+                      SchemeMaster.from_scenario(sc), ic.q0, ic.x0)
     return System(sc, ContactPlant.from_scenario(sc), SlaveController.from_scenario(sc),
                   make_master(sc), ic.q0, ic.x0)

@@ -134,7 +134,7 @@ def _reference(scenario, ticks, tmp_path_factory) -> Path:
     return _REFS[key]
 
 
-def _assert_identical(ref: Path, run: Path, scenario, ticks):
+def _assert_identical(ref: Path, run: Path, scenario, ticks, inputs=INPUTS):
     r = subprocess.run([sys.executable, "-m", "harness.cli", "compare", str(ref), str(run), "--atol", "0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert r.returncode == 0, f"teleop compare exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
@@ -154,7 +154,7 @@ def _assert_identical(ref: Path, run: Path, scenario, ticks):
     for name in NAMES:
         meta = json.loads((run / f"meta_{name}.json").read_text())
         assert meta["error"] is None and meta["mode"] == "lockstep"
-        for link in INPUTS[name]:
+        for link in inputs[name]:
             assert meta["timing"]["inputs"][link]["rejected"] == {}
 
 
@@ -194,6 +194,23 @@ def test_lockstep_with_link_delays_equals_reference(procs, tmp_path, tmp_path_fa
     run = tmp_path / "mp"
     _wait_ok(procs.start_all(scen, _run_id("dl"), run, ticks=TICKS))
     _assert_identical(ref, run, scen, TICKS)
+
+
+def test_lockstep_scheme_equals_reference(procs, tmp_path, tmp_path_factory):
+    """A non-paper scheme (docs/schemes.md) through the same nodes: TDPA with the force
+    sensor link, delays and a lossy, jittery channel on the master links."""
+    scen = _scenario_variant(tmp_path, "tdpa", {
+        "master_to_slave = 0": "master_to_slave = 3",
+        "slave_to_master = 0": "slave_to_master = 2\n\n[scheme]\nkind = \"tdpa\"\nforce = \"measured\"\n"
+                               "\n[channel.slave_to_master]\nloss = { kind = \"bernoulli\", p = 0.1 }\n"
+                               "jitter = { kind = \"uniform\", max_s = 0.003 }"})
+    ticks = 300           # the suite's budget: the scheme's nodes, not its long-run behaviour
+    ref = _reference(scen, ticks, tmp_path_factory)
+    run = tmp_path / "mp"
+    _wait_ok(procs.start_all(scen, _run_id("sch"), run, ticks=ticks))
+    _assert_identical(ref, run, scen, ticks, inputs={
+        "plant": ["joint_command"], "slave": ["joint_state", "scheme_command", "force_sensor"],
+        "master": ["scheme_feedback"]})
 
 
 # --------------------------------------------------------------------------- run-id isolation
