@@ -124,7 +124,10 @@ def channel_power(a: dict, period_s: float):
 
 
 def channel_energy(a: dict, period_s: float):
-    """E[k] = dt sum_{j <= k} (P_m[j] - P_s[j]) [J] (module docstring)."""
+    """E[k] = dt sum_{j <= k} (P_m[j] - P_s[j]) [J] (module docstring), over the ticks up
+    to the first non-finite power (a diverged run: nothing after it is energy)."""
     import numpy as np
     pm, ps = channel_power(a, period_s)
-    return np.cumsum((pm - ps) * period_s)
+    p = (pm - ps) * period_s
+    bad = np.flatnonzero(~np.isfinite(p))
+    return np.cumsum(p[:bad[0]] if len(bad) else p)
