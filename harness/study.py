@@ -371,6 +371,7 @@ STYLES = {"ideal": ("o", "-"), "physical": ("s", "--"), "literal": ("^", "-."), 
 PANELS = (("force_err_rms_n", "force tracking error rms |λ_s − λ_sd| [N]"),
           ("pos_err_rms_mm", "position tracking error rms ‖x_s − x_m‖ [mm]"),
           ("transparency_err_rms_n", "transparency error rms |λ_v − λ_s| [N]"))
+ENERGY_PANEL = ("channel_energy_min_j", "channel energy, minimum over the run [J] (< 0: active)")
 
 
 def plot(study: dict, path) -> None:
@@ -382,13 +383,16 @@ def plot(study: dict, path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
     from matplotlib.lines import Line2D
-    fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), constrained_layout=True)
+    panels = PANELS + ((ENERGY_PANEL,) if any(s != "paper" for s in study.get("schemes", ())) else ())
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 5.0), constrained_layout=True)
     delays = study["delays_ticks"]
     masters = study.get("lines", study["masters"])
     pos = [d for d in delays if d > 0]
-    for ax, (key, label) in zip(axes, PANELS):
-        good = [r["metrics"].get(key) for r in study["runs"] if r["status"] != "diverged"]
-        good = [v for v in good if v is not None and v > 0 and math.isfinite(v)]
+    for ax, (key, label) in zip(axes, panels):
+        energy = key == ENERGY_PANEL[0]
+        good = [r["metrics"].get(key) for r in study["runs"] if r["status"] != "diverged" or energy]
+        good = [abs(v) if energy else v for v in good if v is not None and math.isfinite(v)]
+        good = [v for v in good if v > 0]
         if key in BOUNDS:
             good.append(BOUNDS[key])
         top = max(good) * 10 if good else 1e3
@@ -409,11 +413,20 @@ def plot(study: dict, path) -> None:
             if lost:
                 ax.plot(x[lost], y[lost], "D", mfc="none", mec="k", ms=11, mew=1.5)
             div = [i for i, r in enumerate(rs) if r["status"] == "diverged"]
+            if energy:            # every run's value: diverged runs' channels too
+                ye = np.array([np.nan if r["metrics"].get(key) is None else r["metrics"][key] for r in rs])
+                ax.lines[-1].set_ydata(ye)
+                div = []
             if div:   # one row per master at the top of the panel
                 ax.plot(x[div], np.full(len(div), top / 1.8 ** (im + 1)), "X", color=c, ms=10, mec="k")
         if key in BOUNDS:
             ax.axhline(BOUNDS[key], color="0.5", ls="--", lw=1)
-        ax.set_yscale("log")
+        if energy:
+            ax.set_yscale("symlog", linthresh=1e-6)
+            ax.axhline(0.0, color="0.5", ls="--", lw=1)
+            bottom = -top
+        else:
+            ax.set_yscale("log")
         ax.set_xscale("symlog", linthresh=max(1, min(pos, default=1)), linscale=0.5)
         ax.set_xlim(-0.6, max(delays + [1]) * 1.4)
         ax.set_xticks(delays)
