@@ -1,7 +1,7 @@
 """``teleop``: the teleoperation emulator's command line.
 
 commands: sim (in-process reference run), start (the three processes: what
-scripts/start_all.sh runs), report, compare, soak, tap, bench, faults, study, netns.
+scripts/start_all.sh runs), report, compare, soak, tap, bench, faults, study, sweep, netns.
 Exit status of sim, start and report: the run's verdict (0 ok; docs/realtime.md)."""
 from __future__ import annotations
 
@@ -162,6 +162,12 @@ def main(argv=None) -> int:
     from .study import add_arguments as study_args
     study_args(sd)
     sd.set_defaults(fn=lambda a: __import__("harness.study", fromlist=["main"]).main(a))
+    sw = sub.add_parser("sweep", help="scenario keys over values, one reference run per cell (resumable)",
+                        description=__import__("harness.sweep", fromlist=["__doc__"]).__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    from .sweep import add_arguments as sweep_args
+    sweep_args(sw)
+    sw.set_defaults(fn=lambda a: __import__("harness.sweep", fromlist=["main"]).main(a))
     b = sub.add_parser("bench", help="latency/jitter harness (floors + emulator); "
                        "`bench compute`: per-component cost per tick")
     b.add_argument("what", nargs="?", choices=["compute"], default=None)

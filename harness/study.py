@@ -246,6 +246,21 @@ def _label(r: dict) -> str:
     return r.get("label", r["master"])
 
 
+def run_many(cells: list[tuple[dict, str]], jobs: int, done, keep_records: bool = False) -> None:
+    """``run_one`` of each (scenario dict, run dir), in ``jobs`` worker processes (spawned)
+    or in this one; ``done(i, result)`` as each finishes (in completion order)."""
+    if jobs > 1 and len(cells) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+            futs = {ex.submit(run_one, c[0], c[1], keep_records): i for i, c in enumerate(cells)}
+            for fu in as_completed(futs):
+                done(futs[fu], fu.result())
+    else:
+        for i, c in enumerate(cells):
+            done(i, run_one(c[0], c[1], keep_records))
+
+
 def _summary(runs: list[dict], masters: list[str]) -> dict:
     out = {}
     for mk in masters:
@@ -311,16 +326,7 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                       f"({res['wall_time_s']:.1f} s)", file=sys.stderr)
             bar.update(1)
 
-    if jobs > 1 and len(jobs_list) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_one, j[2], j[3], keep_records): i for i, j in enumerate(jobs_list)}
-            for fu in as_completed(futs):
-                done(futs[fu], fu.result())
-    else:
-        for i, j in enumerate(jobs_list):
-            done(i, run_one(j[2], j[3], keep_records))
+    run_many([(j[2], j[3]) for j in jobs_list], jobs, done, keep_records)
     if bar is not None:
         bar.close()
     runs = []

@@ -1,0 +1,203 @@
+"""``teleop sweep``: any scenario key(s) over values, every cell one in-process reference run.
+
+    teleop sweep --set links.master_to_slave+links.slave_to_master=0,5,10 \\
+                 --set scheme.kind=paper,direct --seeds 2 --out DIR [--jobs N]
+
+``--set KEY=V1,V2,...`` sweeps one dotted scenario key (``[links] master_to_slave`` is
+``links.master_to_slave``); ``KEY1+KEY2=...`` ties keys, which take the same value in each
+cell.  Values are read as TOML values (``5``, ``0.1``, ``true``, ``"wave"`` or bare
+``wave``).  The grid is the product of the ``--set`` options and ``--seeds N`` (seed s sets
+``channel.<link>.seed`` of every link to s: it matters only with an emulated channel).  Every
+cell's scenario is built and validated before anything runs, so a bad key or value fails at
+once, naming it.  Each cell is ``harness.study.run_one`` (the study's metrics, checks and
+status) in ``DIR/cells/<id>/``; a cell whose ``result.json`` exists is skipped, so an
+interrupted sweep resumes where it stopped.  The results: ``DIR/sweep.json``,
+``DIR/sweep.csv`` and ``DIR/sweep.md`` (one row per cell).  ``--jobs N`` runs N cells at once
+in local worker processes.  Not yet: lock-step three-process cells and a cluster engine.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+from common.config import DEFAULT_SCENARIO
+
+COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
+           "channel_energy_min_j")
+CHANNEL_LINKS = ("plant_to_slave", "slave_to_plant", "master_to_slave", "slave_to_master")
+
+
+class SweepError(ValueError):
+    """A bad --set, key or value; the message names it."""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY[+KEY...]=V1,V2,...",
+                   help="a scenario key (dotted) and its values; KEY1+KEY2 ties keys (repeatable)")
+    p.add_argument("--seeds", type=int, default=1, help="channel seeds 1..N per cell (default 1)")
+    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
+    p.add_argument("--out", help="sweep directory (default runs/sweep); resumed when it exists")
+    p.add_argument("--jobs", type=int, default=1, help="cells in parallel (local processes, default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _value(text: str, where: str):
+    import msgspec
+    t = text.strip()
+    if not t:
+        raise SweepError(f"--set {where}: an empty value")
+    try:
+        return msgspec.toml.decode(f"v = {t}".encode())["v"]
+    except msgspec.DecodeError:
+        return t                       # a bare word: a string
+
+
+def parse_set(text: str) -> tuple[tuple[str, ...], list]:
+    """``KEY[+KEY...]=V1,V2,...`` -> (keys, values)."""
+    if "=" not in text:
+        raise SweepError(f"--set {text!r}: expected KEY=V1,V2,...")
+    lhs, rhs = text.split("=", 1)
+    keys = tuple(k.strip() for k in lhs.split("+"))
+    if not all(keys):
+        raise SweepError(f"--set {text!r}: an empty key")
+    vals = [_value(v, lhs) for v in rhs.split(",")]
+    if not vals:
+        raise SweepError(f"--set {text!r}: no values")
+    return keys, vals
+
+
+def _set_key(d: dict, key: str, value) -> None:
+    parts = key.split(".")
+    node = d
+    for i, part in enumerate(parts):
+        if not isinstance(node, dict) or part not in node:
+            raise SweepError(f"--set: unknown scenario key {key!r} (no {'.'.join(parts[:i + 1])!r})")
+        if i == len(parts) - 1:
+            if isinstance(node[part], dict):
+                raise SweepError(f"--set: {key!r} is a section, not a value")
+            node[part] = value
+        else:
+            node = node[part]
+
+
+def grid(base, sets: list[str], seeds: int = 1) -> list[dict]:
+    """Every cell: {"params": {key: value}, "seed": s, "scenario": dict}, each validated
+    (a SweepError naming the key or the value otherwise)."""
+    import msgspec
+
+    from common import config
+    if seeds < 1:
+        raise SweepError(f"--seeds: at least 1, got {seeds}")
+    axes = [parse_set(t) for t in sets]
+    seen = [k for keys, _ in axes for k in keys]
+    dup = sorted({k for k in seen if seen.count(k) > 1})
+    if dup:
+        raise SweepError(f"--set: {', '.join(dup)} given twice")
+    base_d = config.to_dict(base)
+    cells = []
+    for combo in itertools.product(*[vals for _, vals in axes], range(1, seeds + 1)):
+        *values, seed = combo
+        d = json.loads(json.dumps(base_d))
+        params = {}
+        for (keys, _), v in zip(axes, values):
+            for k in keys:
+                _set_key(d, k, v)
+                params[k] = v
+        for link in CHANNEL_LINKS:
+            d["channel"][link]["seed"] = seed
+        try:
+            msgspec.convert(d, type=config.Scenario)
+        except (msgspec.ValidationError, ValueError) as e:
+            shown = ", ".join(f"{k}={v!r}" for k, v in params.items())
+            raise SweepError(f"--set: the cell {shown} is not a valid scenario: {e}") from None
+        cells.append({"params": params, "seed": seed, "scenario": d})
+    return cells
+
+
+def cell_id(i: int, cell: dict) -> str:
+    h = hashlib.blake2b(json.dumps([cell["params"], cell["seed"]], sort_keys=True).encode(),
+                        digest_size=4).hexdigest()
+    return f"c{i:04d}-{h}"
+
+
+def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, jobs: int = 1,
+          progress: bool = True) -> dict:
+    """Run (or resume) the sweep in ``out``; returns the sweep dictionary."""
+    from common import config
+
+    from .study import run_many
+    if ticks is not None:
+        base = config.with_ticks(base, ticks)
+    cells = grid(base, sets, seeds)              # everything validated before any run
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ids = [cell_id(i, c) for i, c in enumerate(cells)]
+    todo = []
+    for cid, c in zip(ids, cells):
+        d = out / "cells" / cid
+        if not (d / "result.json").exists():
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "cell.json").write_text(json.dumps({"params": c["params"], "seed": c["seed"]}, indent=1))
+            todo.append((cid, c))
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(cells), initial=len(cells) - len(todo), unit="cell", desc="teleop sweep",
+                   file=sys.stderr)
+
+    def done(i, res):
+        cid, c = todo[i]
+        (out / "cells" / cid / "result.json").write_text(json.dumps(res, indent=1))
+        if bar is not None:
+            bar.update(1)
+
+    run_many([(c["scenario"], str(out / "cells" / cid / "run")) for cid, c in todo], jobs, done)
+    if bar is not None:
+        bar.close()
+    rows = []
+    for cid, c in zip(ids, cells):
+        r = json.loads((out / "cells" / cid / "result.json").read_text())
+        m = r["metrics"]
+        row = {"cell": cid, **c["params"], "seed": c["seed"], "status": r["status"],
+               "stable": r["status"] in ("ok", "degraded")}
+        row.update({k: m.get(k) for k in COLUMNS if k not in row})
+        rows.append(row)
+    keys = list(dict.fromkeys(k for c in cells for k in c["params"]))
+    res = {"sweep": {"sets": list(sets), "seeds": seeds, "ticks": base.run.ticks, "keys": keys},
+           "cells": len(cells), "ran": len(todo), "skipped": len(cells) - len(todo),
+           "wall_time_s": time.perf_counter() - t0, "rows": rows}
+    (out / "sweep.json").write_text(json.dumps(res, indent=1))
+    cols = ["cell"] + keys + ["seed"] + list(COLUMNS)
+    with open(out / "sweep.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in cols})
+    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)   # noqa: E731
+    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(fmt(r.get(k)) for k in cols) + " |" for r in rows]
+    (out / "sweep.md").write_text("\n".join(md) + "\n")
+    return res
+
+
+def main(args) -> int:
+    from common import config
+    sc = config.load(args.scenario)
+    out = Path(args.out or "runs/sweep")
+    try:
+        res = sweep(sc, args.sets, out, seeds=args.seeds, ticks=args.ticks, jobs=args.jobs,
+                    progress=not args.quiet)
+    except SweepError as e:
+        print(f"teleop sweep: error: {e}", file=sys.stderr)
+        return 2
+    print((out / "sweep.md").read_text(), end="")
+    print(f"{res['cells']} cells ({res['ran']} run, {res['skipped']} already done) in "
+          f"{res['wall_time_s']:.1f} s: {out / 'sweep.csv'}, {out / 'sweep.md'}, {out / 'sweep.json'}")
+    return 0
