@@ -35,6 +35,8 @@ class PlantNode(Node):
         if sc.scheme.kind != "paper" and sc.scheme.force == "measured":
             self.outputs = ("joint_state", "force_sensor")
         self._force = (0.0, 0.0)
+        cols = self.p.truth_columns()
+        self._fidx = tuple(cols.index(c) for c in ("lambda_s_n", "n_true_0", "n_true_1"))
 
     def needed(self, k):
         return {"joint_command": k - self._lag} if k >= 1 else {}
@@ -63,7 +65,8 @@ class PlantNode(Node):
                 tau = inputs["joint_command"]
             tau = clamp_torque(tau, sf.tau_max_nm)          # drive saturation
             self.state, truth = self.p.step(self.state, tau)
-            lam, nx, ny = truth[6], truth[9], truth[10]
+            il, ix, iy = self._fidx
+            lam, nx, ny = truth[il], truth[ix], truth[iy]
             self._force = (lam * nx, lam * ny)
             row = (k - 1, (k - 1) * self.dt) + truth + tau + (1.0 if self.safe else 0.0, float(age))
         out = ({"joint_state": self.p.measure(self.state) + (1.0 if self.safe else 0.0,)}
