@@ -97,7 +97,7 @@ class SchemeMaster:
             raise ValueError("the scheme master is written for 2-link arms")
         if kind not in ("direct", "wave", "tdpa"):
             raise ValueError(f"scheme kind {kind!r}: direct, wave or tdpa")
-        self.arm, self.n, self.kind, self.dt = arm, arm.n, kind, dt
+        self.arm, self.n, self.dim, self.kind, self.dt = arm, arm.n, 2, kind, dt
         self.Kp, self.Kv, self.Ki = tuple(K_ph), tuple(K_vh), tuple(K_ih)
         self.path, self.force = path, force
         self.elbow = -1 if elbow == "up" else 1

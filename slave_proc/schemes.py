@@ -55,7 +55,7 @@ class SchemeSlave:
             raise ValueError("the scheme slave is written for 2-link arms")
         if kind not in ("direct", "wave", "tdpa"):
             raise ValueError(f"scheme kind {kind!r}: direct, wave or tdpa")
-        self.arm, self.n, self.kind, self.dt = arm, arm.n, kind, dt
+        self.arm, self.n, self.dim, self.kind, self.dt = arm, arm.n, 2, kind, dt
         self.obs = GPIObserver(arm, lambdas, dt)
         self.est = GradientEstimator(gamma, epsilon, dt)
         self.pd, self.kp, self.kd = slave_pd, kp, kd

@@ -179,3 +179,12 @@ def test_study_rows_and_the_paper_rows_unchanged(tmp_path):
     assert study.parse_schemes("all") == list(study.SCHEMES)
     with pytest.raises(ValueError, match="--schemes"):
         study.parse_schemes("paper,bilateral")
+
+
+def test_a_non_paper_scheme_on_another_arm_is_refused_naming_the_key():
+    """The scheme laws are written for the 2-link planar arm; a URDF arm with them is a
+    clear error at load time, not a crash in the first tick."""
+    from conftest import SCENARIOS
+    text = (SCENARIOS / "panda_plane.toml").read_text() + '\n[scheme]\nkind = "wave"\n'
+    with pytest.raises(config.ScenarioError, match=r"scheme\.kind"):
+        config.loads(text)
