@@ -321,7 +321,10 @@ def test_live_run_decoded_from_the_doc_and_by_teleop_tap(wire, procs, tmp_path):
             ctl.append(json.loads(buf.decode("utf-8")))
         else:
             pytest.fail(f"a key docs/wire.md does not list: {key}")
-    assert set(by_key) == set(wire["messages"]), pr.text("start") + pr.text("plant", "err")
+    # a run of the paper's scheme carries exactly its four links (the other schemes' keys in
+    # the page are for [scheme] runs, docs/schemes.md)
+    paper_keys = {"plant/joint_state", "slave/joint_command", "master/command", "slave/feedback"}
+    assert set(by_key) == paper_keys <= set(wire["messages"]), pr.text("start") + pr.text("plant", "err")
     for k, msgs in by_key.items():
         m = wire["messages"][k]
         ticks = [d["tick"] for d in msgs]
@@ -364,13 +367,13 @@ def test_live_run_decoded_from_the_doc_and_by_teleop_tap(wire, procs, tmp_path):
                 assert math.isfinite(float(lines[f["name"]])), (k, f["name"])
             assert lines["type"] == wire["messages"][k]["name"]
             seen.setdefault(k, []).append(int(lines["tick"]))
-    assert set(seen) == set(wire["messages"]), pr.text("tap", "err")
+    assert set(seen) == paper_keys, pr.text("tap", "err")
     for k, ticks in seen.items():
         assert ticks == list(range(TICKS)), f"teleop tap, {k}: {ticks[:5]} ... {ticks[-5:]}"
     assert "kind: start" in text and "stopped: the run ended" in pr.text("tap", "err")
     # ---- --rate --latency: a summary per key
     rt = pr.text("taprate")
-    for k in wire["messages"]:
+    for k in sorted(paper_keys):
         row = re.search(rf"^{re.escape(k)}\s+(\d+)\s+([0-9.]+)\s+(\d+)\s+(\d+)\s+(\d+)$", rt, re.M)
         assert row and int(row.group(1)) == TICKS and int(row.group(3)) == 0, (k, rt)
         lat = re.search(rf"^{re.escape(k)}\s+(\d+)\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", rt[rt.index("latency"):], re.M)
