@@ -21,6 +21,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -399,10 +400,20 @@ def test_tap_errors_are_clear(tmp_path):
     p = subprocess.Popen(TELEOP + ["tap", str(tmp_path), "--wait", "60", "--duration", "60"], cwd=ROOT,
                          stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(2.0)
+        # Ctrl-C once it is waiting (its "connecting" line), not at a fixed time: on a loaded
+        # machine its start-up (imports, Zenoh's runtime) can take longer than any fixed sleep
+        err = []
+        reader = threading.Thread(target=lambda: err.extend(p.stderr), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + 60
+        while not any("connecting to" in line for line in err):
+            assert p.poll() is None and time.monotonic() < deadline, "".join(err)
+            time.sleep(0.05)
+        time.sleep(0.5)
         p.send_signal(signal.SIGINT)
-        assert p.wait(30) == 130
-        assert "interrupted" in p.stderr.read()
+        assert p.wait(30) == 130, "".join(err)
+        reader.join(5)
+        assert "interrupted" in "".join(err)
     finally:
         if p.poll() is None:
             p.kill()
