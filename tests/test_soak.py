@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from harness import soak
-from conftest import ROOT
+from conftest import ROOT, sigint_default
 
 TIMEOUT_S = 300          # only there so that a broken soak cannot hang the suite
 
@@ -45,7 +45,7 @@ def _processes_naming(text: str) -> list[int]:
 def _soak(out: Path, *args) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "harness.cli", "soak", "--out", str(out), *args],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=sigint_default)
 
 
 def _kill_leftovers(p: subprocess.Popen, out: Path):

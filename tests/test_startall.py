@@ -25,7 +25,7 @@ from common.record import read_table, to_arrays
 from common.transport import mesh_endpoints
 from harness import report
 from harness.sim import run_reference
-from conftest import PAPER, ROOT
+from conftest import PAPER, ROOT, sigint_default
 
 TICKS = 800
 LONG = 100_000          # a run far longer than the test: it is stopped mid-run
@@ -96,11 +96,9 @@ class Start:
         self.extra: list[subprocess.Popen] = []
         cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--run-id", run_id,
                "--out", str(out), "--no-figures", *args]
-        # a shell's background job (e.g. CI) may hand us SIGINT ignored, and an ignored
-        # signal stays ignored across exec: reset it so that the SIGINT test means something
         self.p = subprocess.Popen(cmd, cwd=ROOT, stdout=self.stdout_f, stderr=self.stderr_f,
                                   stdin=subprocess.DEVNULL, start_new_session=True,
-                                  preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                                  preexec_fn=sigint_default)
 
     def children(self) -> dict[str, int]:
         """{name: pid} of the emulator processes the start process runs now."""

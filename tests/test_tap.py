@@ -27,7 +27,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, sigint_default
 
 WIRE = ROOT / "docs" / "wire.md"
 TELEOP = [sys.executable, "-m", "harness.cli"]
@@ -398,7 +398,7 @@ def test_tap_errors_are_clear(tmp_path):
     assert time.monotonic() - t0 < 30
     # Ctrl-C while waiting for the run: a clean stop, exit 130
     p = subprocess.Popen(TELEOP + ["tap", str(tmp_path), "--wait", "60", "--duration", "60"], cwd=ROOT,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default)
     try:
         # Ctrl-C once it is waiting (its "connecting" line), not at a fixed time: on a loaded
         # machine its start-up (imports, Zenoh's runtime) can take longer than any fixed sleep
