@@ -84,7 +84,7 @@ def _wait_records(path: Path, min_bytes: int, timeout=60.0, proc=None, console: 
 
 # the safe-state flag(s) of each process, in its own record (record_<process>.arrows)
 SAFE_FLAGS = {"plant": ("plant_safe_state",),
-              "slave": ("slave_hold", "slave_no_state", "slave_protective_stop"),
+              "slave": ("slave_hold", "slave_no_state", "slave_protective_stop", "slave_frozen"),
               "master": ("master_feedback_lost",)}
 
 
@@ -92,8 +92,8 @@ def survivor_safe_states(run_dir: Path, survivors) -> dict:
     """Each survivor's safe-state flags at the end of the run, read from its own record:
     ``{name: {"last_tick", "flags": {column: value at the last row}, "safe"}}``; ``safe``
     when one of its flags is set on its last recorded row (the plant braked; the slave
-    holding, without joint state, or in a protective stop; the master no longer rendering
-    force)."""
+    holding, without joint state, in a protective stop, or frozen because the plant braked;
+    the master no longer rendering force)."""
     out = {}
     for n in survivors:
         e = {"last_tick": None, "flags": {}, "safe": False}

@@ -7,7 +7,7 @@ import pytest
 
 from common import config
 from common.record import read_table, to_arrays
-from harness import faults
+from harness import faults, verdict
 from conftest import PAPER
 
 
@@ -96,7 +96,13 @@ def test_killed_process(tmp_path, victim, mode):
     # every survivor, also the last of a chain of exits (the runtime restarts a survivor's
     # grace when a further peer goes, so its own watchdog gets its time)
     for n, col in END_FLAGS[victim].items():
-        assert last[n] == 1.0, (n, col, d)
+        if d["start_exit_code"] == verdict.EXIT["host_stall"]:
+            # a host stall can brake the plant before the victim's loss reaches a survivor's
+            # own watchdog (the slave then freezes: also its safe state, not its hold); the
+            # run says host_stall, and every survivor must still end in a safe state
+            assert d["safe_states"][n]["safe"], (n, d)
+        else:
+            assert last[n] == 1.0, (n, col, d)
     assert row["safe_state_reached"], d
 
 
@@ -162,3 +168,15 @@ def test_diverging_slave_stops_commanding_and_the_plant_brakes(tmp_path):
     assert np.all(np.isfinite(a["q_s_rad_0"]))
     # frozen from tick 2 (anti-windup, tests/test_antiwindup.py): no non-finite value, no fault
     assert not info.get("faults") and np.all(np.isfinite(a["lambda_hat_n"]))
+
+
+def test_a_slave_frozen_by_the_brake_is_in_its_safe_state(tmp_path):
+    """The plant braked (e.g. in a host stall) before the slave's hold watchdog: the slave
+    freezes (anti-windup, no torque), which is one of its safe states, as its node says."""
+    _write_record(tmp_path / "record_plant.arrows", ["plant_safe_state"], [(0.0,)] * 9 + [(1.0,)])
+    cols = ["slave_hold", "slave_no_state", "slave_protective_stop", "slave_frozen"]
+    _write_record(tmp_path / "record_slave.arrows", cols, [(0.0,) * 4] * 9 + [(0.0, 0.0, 0.0, 1.0)])
+    ok, states = faults.survivors_safe(tmp_path, "master")
+    assert ok and states["slave"]["flags"]["slave_frozen"] == 1.0
+    _write_record(tmp_path / "record_slave.arrows", cols, [(0.0,) * 4] * 10)
+    assert not faults.survivors_safe(tmp_path, "master")[0]
