@@ -241,7 +241,15 @@ def test_frozen_process_in_real_time(tmp_path, who):
         # elsewhere in the run are not this test's business
         t0 = min(e["t_s"] for e in ours) if ours else None
         near = [e for e in safety if t0 is not None and t0 - 0.01 <= e["t_s"] <= t0 + 0.2]
-        assert ids and not near, (near, console)
+        latched = [e for e in near if e["kind"] in ("brake", "protective_stop")]
+        assert ids and not latched, (near, console)
+        if near:
+            # the three resume one by one on a loaded host: a transient watchdog (the slave's
+            # freeze or state lost, the master's feedback lost) may act before the plant's
+            # shift is applied - documented (docs/realtime.md, "the brake waits to know"),
+            # and the verdict must then put it on the host
+            assert {e["kind"] for e in near} <= {"hold", "freeze", "state_lost", "feedback_lost"}, near
+            assert m["verdict"] == "host_stall", (near, m["verdict_reasons"])
         assert m["verdict"] in ("ok", "degraded", "host_stall"), m["verdict_reasons"]
     for n in ("plant", "slave", "master"):
         a = to_arrays(read_table(out / f"record_{n}.arrows")[0])
