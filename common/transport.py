@@ -944,22 +944,22 @@ class Liveliness:
 
         self._watch = session.liveliness().declare_subscriber(f"{prefix}/alive/*", handler, history=True)
 
-    def drop(self) -> None:
-        if self._token is not None:
+    @staticmethod
+    def _undeclare(entity) -> None:
+        if entity is not None:
             try:
-                self._token.undeclare()
+                entity.undeclare()
             except Exception:
                 pass
-            self._token = None
+
+    def drop(self) -> None:
+        self._undeclare(self._token)
+        self._token = None
 
     def close(self) -> None:
         self.drop()
-        if self._watch is not None:
-            try:
-                self._watch.undeclare()
-            except Exception:
-                pass
-            self._watch = None
+        self._undeclare(self._watch)
+        self._watch = None
 
 
 class Bus:

@@ -32,7 +32,8 @@ class PlantNode(Node):
         self._lag = 1 + self.inputs[0].delay
         # [scheme] force = "measured": a force sensor, lambda_s times the true normal at the
         # start of the last tick, published with each joint state (docs/schemes.md)
-        if sc.scheme.kind != "paper" and sc.scheme.force == "measured":
+        self._sensor = sc.scheme.kind != "paper" and sc.scheme.force == "measured"
+        if self._sensor:
             self.outputs = ("joint_state", "force_sensor")
         self._force = (0.0, 0.0)
         cols = self.p.truth_columns()
@@ -65,13 +66,14 @@ class PlantNode(Node):
                 tau = inputs["joint_command"]
             tau = clamp_torque(tau, sf.tau_max_nm)          # drive saturation
             self.state, truth = self.p.step(self.state, tau)
-            il, ix, iy = self._fidx
-            lam, nx, ny = truth[il], truth[ix], truth[iy]
-            self._force = (lam * nx, lam * ny)
+            if self._sensor:                 # only runs with a force sensor pay for it
+                il, ix, iy = self._fidx
+                lam, nx, ny = truth[il], truth[ix], truth[iy]
+                self._force = (lam * nx, lam * ny)
             row = (k - 1, (k - 1) * self.dt) + truth + tau + (1.0 if self.safe else 0.0, float(age))
         out = ({"joint_state": self.p.measure(self.state) + (1.0 if self.safe else 0.0,)}
                if k < self.N else {})
-        if k < self.N and len(self.outputs) > 1:
+        if k < self.N and self._sensor:
             out["force_sensor"] = self._force
         return self.guard(k, out), row
 
