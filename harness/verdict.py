@@ -67,6 +67,10 @@ FLAGS = {
     "master_feedback_lost": ("master", "feedback_lost", "age_slave_feedback_ticks",
                              "no slave feedback for {age} ticks: force rendering stopped"),
 }
+# a flag whose value says more than "set": value -> cause (no input age: the input was fresh)
+FLAG_VALUE_CAUSES = {
+    "master_feedback_lost": {2: "the slave reports its safe state: force rendering stopped"},
+}
 SAFETY_KINDS = {k for _, k, _, _ in FLAGS.values()}
 AGE_COLUMNS = ("age_joint_command_ticks", "age_joint_state_ticks", "age_master_command_ticks",
                "age_slave_feedback_ticks")
@@ -88,10 +92,11 @@ def record_events(a: dict, period_s: float) -> list[dict]:
             k = int(ticks[i])
             ages = {c[4:-6]: float(a[c][i]) for c in AGE_COLUMNS if c in a}
             age = ages.get(age_col[4:-6]) if age_col else None
+            why = FLAG_VALUE_CAUSES.get(col, {}).get(int(round(float(a[col][i])))) if rising else None
             ev = {"tick": k, "t_s": k * period_s, "process": proc,
                   "kind": kind if rising else f"{kind}_end",
-                  "cause": (cause.format(age=int(age) if age is not None and np.isfinite(age) else "?")
-                            if rising else f"{kind} cleared"),
+                  "cause": (why or (cause.format(age=int(age) if age is not None and np.isfinite(age) else "?")
+                            if rising else f"{kind} cleared")),
                   "input_age_ticks": ages}
             out.append(ev)
     return out

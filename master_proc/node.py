@@ -7,6 +7,7 @@ scenario's ``master.kind`` (``physical.make_master``).
 
 Safety: feedback lost (``safety.master_feedback_timeout_ticks``) or the slave reporting its
 safe state: no force is rendered (the human moves the master freely) until feedback returns.
+The record's ``master_feedback_lost`` says which: 1 (timed out) or 2 (the slave's safe state).
 """
 from __future__ import annotations
 
@@ -51,14 +52,17 @@ class MasterNode(Node):
             age = ages[self._fb]
             tmo = self.tmo
             # no feedback, or the slave in its safe state: stop rendering force
-            render = not (tmo and age >= tmo) and not fb.slave_safe > 0.5
+            lost = bool(tmo and age >= tmo)
+            told = fb.slave_safe > 0.5
+            render = not lost and not told
             if self._paper:
                 self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
             else:
                 self.state, diag = self.m.step(self.state, fb, k - 1, render=render,
                                                stamp=k - self._lag - age)
             self.rendering = render
-            row = (k - 1, (k - 1) * self.dt) + diag + (0.0 if render else 1.0, float(age))
+            # master_feedback_lost: 1 the feedback timed out, 2 the slave reports its safe state
+            row = (k - 1, (k - 1) * self.dt) + diag + (1.0 if lost else 2.0 if told else 0.0, float(age))
         out = {self.outputs[0]: self.m.output(self.state, k).values()} if k < self.N else {}
         return self.guard(k, out), row
 

@@ -48,6 +48,21 @@ from .master import human_intent
 
 
 PUSH_BLEND_N = 1.0     # [N]: below this felt force the push direction is the fed-back normal
+# The operator's joint-space task law inverts J_m: below a smallest singular value of
+# SINGULAR_REACH_FRACTION x the device's reach (0.049 m for the paper's arm; its runs stay
+# above 0.21 m) the inverse is damped least squares with mu^2 = (1 - (sigma/eps)^2) eps^2
+# (variable damping: 0 at the threshold, eps^2 at the singularity), so a device pushed to
+# its workspace boundary (the operator leaning on a surface whose feedback is late) stays
+# finite instead of dividing by det J_m -> 0.
+SINGULAR_REACH_FRACTION = 0.065
+
+
+def dls_inverse(J00: float, J01: float, J10: float, J11: float, mu2: float):
+    """(J^T J + mu2 I)^-1 J^T of a 2x2 J, row-major; J^-1 when mu2 = 0 and J is regular."""
+    A00, A01, A11 = J00 * J00 + J10 * J10 + mu2, J00 * J01 + J10 * J11, J01 * J01 + J11 * J11 + mu2
+    dA = A00 * A11 - A01 * A01
+    return ((A11 * J00 - A01 * J01) / dA, (A11 * J10 - A01 * J11) / dA,
+            (A00 * J01 - A01 * J00) / dA, (A00 * J11 - A01 * J10) / dA)
 
 
 class SchemeMasterState(NamedTuple):
@@ -103,6 +118,7 @@ class SchemeMaster:
         self.elbow = -1 if elbow == "up" else 1
         self.b, self.ki, self.bh, self.substeps, self.ramp = b, k_i, b_h, substeps, ramp_s
         self.kh = k_h             # > 0: the impedance operator (a preloaded spring, no integral)
+        self.sigma_min2 = (SINGULAR_REACH_FRACTION * sum(arm.l)) ** 2
 
     @classmethod
     def from_scenario(cls, sc):
@@ -172,6 +188,7 @@ class SchemeMaster:
         (xd0, xd1), (vd0_, vd1_) = self.path(k * dt)
         t2 = arm.terms2
         kh = self.kh if render else 0.0
+        eps2 = self.sigma_min2
 
         def acc(s, a0, a1, u0, u1):
             G00, G01, G11, M0, M1, x, y, K00, K01, K10, K11, _, _ = t2(a0, a1, u0, u1)
@@ -181,11 +198,21 @@ class SchemeMaster:
             w0, w1 = K00 * u0 + K01 * u1 - vd0_, K10 * u0 + K11 * u1 - vd1_
             dn, wn = n0 * d0 + n1 * d1, n0 * w0 + n1 * w1
             d0, d1, w0, w1 = d0 - dn * n0, d1 - dn * n1, w0 - wn * n0, w1 - wn * n1
-            e0, e1 = (K11 * d0 - K01 * d1) / dK, (K00 * d1 - K10 * d0) / dK
-            f0, f1 = (K11 * w0 - K01 * w1) / dK, (K00 * w1 - K10 * w0) / dK
-            r0 = kp0 * e0 + kv0 * f0 + ki0 * st.int_e[0]
-            r1 = kp1 * e1 + kv1 * f1 + ki1 * st.int_e[1]
-            F0, F1 = (K11 * r0 - K10 * r1) / dK, (K00 * r1 - K01 * r0) / dK     # J^-T r
+            fro = K00 * K00 + K01 * K01 + K10 * K10 + K11 * K11
+            s2 = 0.5 * (fro - math.sqrt(max(fro * fro - 4.0 * dK * dK, 0.0)))   # sigma_min^2
+            if s2 >= eps2:
+                e0, e1 = (K11 * d0 - K01 * d1) / dK, (K00 * d1 - K10 * d0) / dK
+                f0, f1 = (K11 * w0 - K01 * w1) / dK, (K00 * w1 - K10 * w0) / dK
+                r0 = kp0 * e0 + kv0 * f0 + ki0 * st.int_e[0]
+                r1 = kp1 * e1 + kv1 * f1 + ki1 * st.int_e[1]
+                F0, F1 = (K11 * r0 - K10 * r1) / dK, (K00 * r1 - K01 * r0) / dK     # J^-T r
+            else:       # near a singularity: damped least squares, P = (J^T J + mu^2 I)^-1 J^T
+                P00, P01, P10, P11 = dls_inverse(K00, K01, K10, K11, (1.0 - s2 / eps2) * eps2)
+                e0, e1 = P00 * d0 + P01 * d1, P10 * d0 + P11 * d1
+                f0, f1 = P00 * w0 + P01 * w1, P10 * w0 + P11 * w1
+                r0 = kp0 * e0 + kv0 * f0 + ki0 * st.int_e[0]
+                r1 = kp1 * e1 + kv1 * f1 + ki1 * st.int_e[1]
+                F0, F1 = P00 * r0 + P10 * r1, P01 * r0 + P11 * r1                 # P^T r
             Fn = n0 * F0 + n1 * F1
             nf = fpush + bh * (n0 * (K00 * u0 + K01 * u1) + n1 * (K10 * u0 + K11 * u1)) + kh * dn
             F0, F1 = F0 - Fn * n0 + nf * n0, F1 - Fn * n1 + nf * n1

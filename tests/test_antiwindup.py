@@ -69,8 +69,8 @@ def test_diverging_slave_freezes_after_its_protective_stop(tmp_path):
 
 
 def test_master_stops_rendering_on_the_slave_safe_flag():
-    """One master tick with fresh feedback flagged slave_safe: force rendering stops (its
-    record flag set) exactly as when the feedback is lost; unflagged, it renders."""
+    """One master tick with fresh feedback flagged slave_safe: force rendering stops, its
+    record flag set to 2 (the slave's safe state; 1 is a lost feedback); unflagged, it renders."""
     sc = config.load(PAPER)
     vals = initial_conditions(sc).slave_feedback.values()[:-1]
     rows = {}
@@ -79,4 +79,4 @@ def test_master_stops_rendering_on_the_slave_safe_flag():
         m.tick(0, {}, {})
         _, row = m.tick(1, {"slave_feedback": vals + (safe,)}, {"slave_feedback": 0})
         rows[safe] = row[-2]                  # master_feedback_lost
-    assert rows == {0.0: 0.0, 1.0: 1.0}
+    assert rows == {0.0: 0.0, 1.0: 2.0}

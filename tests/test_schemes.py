@@ -188,3 +188,49 @@ def test_a_non_paper_scheme_on_another_arm_is_refused_naming_the_key():
     text = (SCENARIOS / "panda_plane.toml").read_text() + '\n[scheme]\nkind = "wave"\n'
     with pytest.raises(config.ScenarioError, match=r"scheme\.kind"):
         config.loads(text)
+
+
+# ------------------------------------------------------- the operator at a singularity
+def test_dls_inverse_is_the_inverse_when_undamped_and_finite_at_a_singularity():
+    from master_proc.schemes import dls_inverse
+    J = np.array([[0.3, -0.2], [0.5, 0.7]])
+    assert np.allclose(np.array(dls_inverse(*J.ravel(), 0.0)).reshape(2, 2), np.linalg.inv(J),
+                       rtol=1e-13, atol=1e-13)
+    S = np.array([[0.0, 0.0], [0.76, 0.38]])                 # the stretched arm: rank 1
+    mu2 = 0.04 ** 2
+    P = np.array(dls_inverse(*S.ravel(), mu2)).reshape(2, 2)
+    assert np.allclose(P, np.linalg.solve(S.T @ S + mu2 * np.eye(2), S.T), rtol=1e-12, atol=1e-12)
+    # along the reachable direction it still inverts: S P y ~ y for y = (0, 1) up to mu
+    y = np.array([0.0, 1.0])
+    assert abs(float((S @ P @ y)[1]) - 1.0) < 1e-2
+
+
+def test_scheme_master_stays_finite_with_the_device_stretched(sc=BASE):
+    """A device at its workspace boundary (q_1 = 0: det J_m = 0) with the operator pushing: the
+    operator's task law divided by det J_m (a ZeroDivisionError, or inf); with the damped
+    inverse one tick stays finite and the device's speed bounded."""
+    from common.schema import SchemeFeedback
+    from master_proc.schemes import SchemeMaster
+    m = SchemeMaster.from_scenario(config.replace(BASE, scheme=config.Scheme(kind="direct")))
+    st = m.initial((0.0, 0.0), (0.5, 0.3))._replace(q=(0.2, 0.0), qd=(0.0, 0.0))
+    fb = SchemeFeedback(12.0, (5.0, 3.0), (0.8, 0.6), (0.7, 0.2), (0.0, 0.0))
+    for k in range(1, 50):
+        st, diag = m.step(st, fb, k)
+    assert all(math.isfinite(v) for v in diag)
+    assert max(abs(v) for v in st.qd) < 50.0, st.qd
+
+
+def test_direct_reflection_with_half_a_second_of_delay_ends_in_a_clean_safety_stop(tmp_path):
+    """500 ticks each way, the observer's force: the slave's protective stop (its estimate
+    diverges) reaches the master half a second later, while the operator, feeling nothing,
+    has pushed the device to its workspace boundary. Before the damped inverse the master's
+    state went non-finite at tick 1025 (a `fault`); now every recorded value is finite."""
+    sc = _scenario(1300, delay=500, kind="direct")
+    a = _run(sc, tmp_path)
+    from harness.report import report
+    m = report(tmp_path, figs=False)
+    assert m["verdict"] == "safety_stop", m.get("reasons")
+    for c in ("q_m_rad_0", "q_m_rad_1", "qd_m_rad_s_0", "qd_m_rad_s_1", "tau_h_nm_0", "tau_h_nm_1"):
+        assert np.isfinite(a[c]).all(), c
+    causes = {e["kind"]: e["cause"] for e in m["events"] if e["process"] == "master"}
+    assert causes.get("feedback_lost", "").startswith("the slave reports its safe state"), causes
