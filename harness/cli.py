@@ -157,8 +157,9 @@ def main(argv=None) -> int:
     from .netns import add_arguments, dispatch
     add_arguments(nn)
     nn.set_defaults(fn=dispatch)
-    sd = sub.add_parser("study", help="studies (delay: sweep the master<->slave delay, lock-step)")
-    sd.add_argument("what", choices=["delay"])
+    sd = sub.add_parser("study", help="studies (delay: sweep the master<->slave delay; loss: the loss "
+                                      "on both master links at one delay; reference runs)")
+    sd.add_argument("what", choices=["delay", "loss"])
     from .study import add_arguments as study_args
     study_args(sd)
     sd.set_defaults(fn=lambda a: __import__("harness.study", fromlist=["main"]).main(a))

@@ -1,4 +1,5 @@
-"""``teleop study delay``: sweep the master <-> slave delay (lock-step, reproducible).
+"""``teleop study delay``: sweep the master <-> slave delay (lock-step, reproducible);
+``teleop study loss``: sweep the loss probability on both master links at one delay.
 
 For each master (``ideal``, ``physical``, ``literal``: ``master.kind``) and each delay d
 (ticks, applied to both ``links.master_to_slave`` and ``links.slave_to_master``, so the
@@ -29,6 +30,11 @@ errors and ``channel_energy_min_j``; a summary per line of the figure: where eac
 first appears) and ``delay_study.png`` (force tracking, position tracking and transparency
 errors against delay, log y, one line per master or scheme, markers for lost-contact and
 diverged runs).
+
+``teleop study loss --losses 0,0.05,0.1,0.2 --delays 5`` runs the same lines at one delay
+(``--delays``, default 5 ticks) over Bernoulli loss probabilities on both master links (one
+channel seed, ``--seed``); its rows also hold ``loss_p``; the figure is ``loss_study.png``
+with the loss on the x axis.
 """
 from __future__ import annotations
 
@@ -52,15 +58,18 @@ FORCE_BLOWUP_N = 100.0          # force error above this: diverged (lambda_sd <=
 FINITE_COLUMNS = ("x_m_m_0", "x_m_m_1", "lambda_v_n", "x_s_m_0", "x_s_m_1", "lambda_s_n",
                   "lambda_hat_n", "q_m_rad_0", "q_m_rad_1")
 ROW_METRICS = ("force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm", "channel_energy_min_j")
-ROW_KEYS = ("scheme", "master", "label", "force", "delay_ticks", "stable", "status") + ROW_METRICS
+ROW_KEYS = ("scheme", "master", "label", "force", "delay_ticks", "loss_p", "stable", "status") + ROW_METRICS
+DEFAULT_LOSSES = "0,0.05,0.1,0.2"
+LOSS_STUDY_DELAY = "5"
 REFERENCE_NOTE = ("in-process reference runs (harness.sim.run_reference): equal bit for bit to "
                   "the lock-step three-process run of the same scenario")
 
 
 def add_arguments(p) -> None:
     """The arguments of ``teleop study delay`` (all optional)."""
-    p.add_argument("--delays", default=DEFAULT_DELAYS,
-                   help=f"delays in ticks, each way, comma-separated (default {DEFAULT_DELAYS})")
+    p.add_argument("--delays", default=None,
+                   help=f"delays in ticks, each way, comma-separated (default {DEFAULT_DELAYS}; "
+                        f"study loss: one delay, default {LOSS_STUDY_DELAY})")
     p.add_argument("--master", default=None,
                    help="masters of the paper scheme, comma-separated: ideal, physical, literal, or "
                         f"all (default {DEFAULT_MASTERS}; with --schemes the scenario's master.kind)")
@@ -70,7 +79,10 @@ def add_arguments(p) -> None:
     p.add_argument("--force", choices=["estimated", "measured"], default="estimated",
                    help="the force the non-paper schemes feed back (default estimated: the observer's)")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
-                   help="Bernoulli loss probability on both master links (default 0)")
+                   help="Bernoulli loss probability on both master links (default 0; study delay)")
+    p.add_argument("--losses", default=None,
+                   help=f"study loss: loss probabilities, comma-separated (default {DEFAULT_LOSSES}); "
+                        f"the delay is --delays (one value, default {LOSS_STUDY_DELAY})")
     p.add_argument("--seed", type=int, default=1, help="channel seed (default 1)")
     p.add_argument("--out", help="output directory (default runs/delay-study)")
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
@@ -106,6 +118,16 @@ def _parse_choices(text, choices, option: str) -> list[str]:
     if not vals or bad:
         raise ValueError(f"{option}: choose from {', '.join(choices)} or all, got {text!r}")
     return list(dict.fromkeys(vals))
+
+
+def parse_losses(text) -> list[float]:
+    try:
+        vals = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--losses: expected comma-separated probabilities, got {text!r}") from None
+    if not vals or any(not (0.0 <= v <= 1.0) for v in vals):
+        raise ValueError(f"--losses: need one or more probabilities in [0, 1], got {text!r}")
+    return sorted(dict.fromkeys(vals))
 
 
 def parse_masters(text) -> list[str]:
@@ -261,23 +283,25 @@ def run_many(cells: list[tuple[dict, str]], jobs: int, done, keep_records: bool 
             done(i, run_one(c[0], c[1], keep_records))
 
 
-def _summary(runs: list[dict], masters: list[str]) -> dict:
+def _summary(runs: list[dict], masters: list[str], x: str = "delay_ticks") -> dict:
+    """Per line: where each status first appears along ``x`` (the keys keep their delay
+    names, ``..._ticks``; in a loss study their values are loss probabilities)."""
     out = {}
     for mk in masters:
-        rs = sorted((r for r in runs if _label(r) == mk), key=lambda r: r["delay_ticks"])
+        rs = sorted((r for r in runs if _label(r) == mk), key=lambda r: r[x])
         s = {"ok_up_to_ticks": None, "first_degraded_ticks": {}, "first_lost_contact_ticks": None,
              "first_diverged_ticks": None, "stops_working_ticks": None}
         for r in rs:
             if r["status"] != "ok":
                 break
-            s["ok_up_to_ticks"] = r["delay_ticks"]
+            s["ok_up_to_ticks"] = r[x]
         for key in BOUNDS:
             s["first_degraded_ticks"][key] = next(
-                (r["delay_ticks"] for r in rs if r["status"] != "ok" and
+                (r[x] for r in rs if r["status"] != "ok" and
                  (r["metrics"].get(key) is None or r["metrics"][key] > BOUNDS[key])), None)
-        s["first_lost_contact_ticks"] = next((r["delay_ticks"] for r in rs if r["status"] == "lost_contact"), None)
-        s["first_diverged_ticks"] = next((r["delay_ticks"] for r in rs if r["status"] == "diverged"), None)
-        s["stops_working_ticks"] = next((r["delay_ticks"] for r in rs
+        s["first_lost_contact_ticks"] = next((r[x] for r in rs if r["status"] == "lost_contact"), None)
+        s["first_diverged_ticks"] = next((r[x] for r in rs if r["status"] == "diverged"), None)
+        s["stops_working_ticks"] = next((r[x] for r in rs
                                          if r["status"] in ("lost_contact", "diverged")), None)
         out[mk] = s
     return out
@@ -286,12 +310,17 @@ def _summary(runs: list[dict], masters: list[str]) -> dict:
 def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                 ticks: int | None = None, jobs: int = 1, progress: bool = True,
                 keep_records: bool = False, scenario_path: str | None = None,
-                schemes: list[str] | None = None, force: str = "estimated") -> dict:
+                schemes: list[str] | None = None, force: str = "estimated",
+                losses: list[float] | None = None) -> dict:
     """Run the sweep, write ``study.json`` and ``delay_study.png`` in ``out``; return the
-    study dictionary."""
+    study dictionary.  ``losses``: a loss study instead (``delays``: its one delay),
+    ``loss_study.png``."""
     from common import config
     if not 0.0 <= loss <= 1.0:
         raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
+    if losses is not None and len(delays) != 1:
+        raise ValueError(f"--delays: a loss study runs at one delay, got {list(delays)}")
+    points = [(delays[0], p) for p in losses] if losses is not None else [(d, loss) for d in delays]
     if ticks is not None:
         sc = config.with_ticks(sc, ticks)
     out = Path(out)
@@ -305,9 +334,10 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
         else:
             lines.append((sch, None, sch + ("-measured" if force == "measured" else "")))
     for sch, mk, label in lines:
-        for d in delays:
-            s = scenario_for(sc, mk or sc.master.kind, d, loss, seed, sch, force)
-            jobs_list.append((label, d, config.to_dict(s), str(out / "runs" / f"{label}_d{d:05d}"), sch, mk))
+        for d, p in points:
+            s = scenario_for(sc, mk or sc.master.kind, d, p, seed, sch, force)
+            name = f"{label}_d{d:05d}" + (f"_p{p:g}" if losses is not None else "")
+            jobs_list.append((label, d, config.to_dict(s), str(out / "runs" / name), sch, mk, p))
     t0 = time.perf_counter()
     results: dict[int, dict] = {}
     bar = None
@@ -321,7 +351,8 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
         if bar is not None:
             m = res["metrics"]
             f = lambda k: "-" if m.get(k) is None else f"{m[k]:.3g}"   # noqa: E731
-            bar.write(f"  {mk:8s} d = {d:5d} ticks: {res['status']:12s} force {f('force_err_rms_n')} N, "
+            at = f"p = {jobs_list[i][6]:<5g}" if losses is not None else f"d = {d:5d} ticks"
+            bar.write(f"  {mk:8s} {at}: {res['status']:12s} force {f('force_err_rms_n')} N, "
                       f"pos {f('pos_err_rms_mm')} mm, transparency {f('transparency_err_rms_n')} N "
                       f"({res['wall_time_s']:.1f} s)", file=sys.stderr)
             bar.update(1)
@@ -330,10 +361,10 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
     if bar is not None:
         bar.close()
     runs = []
-    for i, (label, d, _, rdir, sch, mk) in enumerate(jobs_list):
+    for i, (label, d, _, rdir, sch, mk, p) in enumerate(jobs_list):
         r = results[i]
         m = r["metrics"]
-        run = {"master": mk, "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt,
+        run = {"master": mk, "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt, "loss_p": p,
                "status": r["status"], "reason": r["reason"], "metrics": m,
                "checks": r["checks"], "wall_time_s": r["wall_time_s"],
                "run_dir": str(Path(rdir).relative_to(out)), "scheme": sch,
@@ -342,16 +373,20 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
             run["label"], run["force"] = label, force
         run.update({k: m.get(k) for k in ROW_METRICS})
         runs.append(run)
+    x = "loss_p" if losses is not None else "delay_ticks"
     study = {
-        "study": "delay",
+        "study": "loss" if losses is not None else "delay",
+        "x": x,
         "mode": "reference",
         "note": REFERENCE_NOTE,
         "scenario": scenario_path,
         "ticks": sc.run.ticks,
         "period_s": dt,
         "delay_links": ["master_to_slave", "slave_to_master"],
-        "loss": {"kind": "bernoulli", "p": loss, "seed": seed,
-                 "links": ["master_to_slave", "slave_to_master"]} if loss > 0 else {"kind": "none"},
+        "loss": ({"kind": "bernoulli", "p": list(losses), "seed": seed,
+                  "links": ["master_to_slave", "slave_to_master"]} if losses is not None else
+                 {"kind": "bernoulli", "p": loss, "seed": seed,
+                  "links": ["master_to_slave", "slave_to_master"]} if loss > 0 else {"kind": "none"}),
         "delays_ticks": list(delays),
         "masters": list(masters),
         "schemes": list(schemes or ["paper"]),
@@ -360,12 +395,18 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
         "force_blowup_n": FORCE_BLOWUP_N,
         "runs": runs,
         "rows": [{k: r.get(k) for k in ROW_KEYS} for r in runs],
-        "summary": _summary(runs, [label for _, _, label in lines]),
+        "summary": _summary(runs, [label for _, _, label in lines], x),
         "wall_time_s": time.perf_counter() - t0,
     }
+    if losses is not None:
+        study["losses"] = list(losses)
     (out / "study.json").write_text(json.dumps(study, indent=1))
-    plot(study, out / "delay_study.png")
+    plot(study, out / figure_name(study))
     return study
+
+
+def figure_name(study: dict) -> str:
+    return "loss_study.png" if study.get("study") == "loss" else "delay_study.png"
 
 
 COLORS = {"ideal": "tab:blue", "physical": "tab:orange", "literal": "tab:red", "direct": "tab:green",
@@ -391,7 +432,9 @@ def plot(study: dict, path) -> None:
     from matplotlib.lines import Line2D
     panels = PANELS + ((ENERGY_PANEL,) if any(s != "paper" for s in study.get("schemes", ())) else ())
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 5.0), constrained_layout=True)
-    delays = study["delays_ticks"]
+    xkey = study.get("x", "delay_ticks")
+    loss_x = xkey == "loss_p"
+    delays = study["losses"] if loss_x else study["delays_ticks"]
     masters = study.get("lines", study["masters"])
     pos = [d for d in delays if d > 0]
     for ax, (key, label) in zip(axes, panels):
@@ -404,8 +447,8 @@ def plot(study: dict, path) -> None:
         top = max(good) * 10 if good else 1e3
         bottom = min(good) / 3 if good else 1e-3
         for im, mk in enumerate(masters):
-            rs = sorted((r for r in study["runs"] if _label(r) == mk), key=lambda r: r["delay_ticks"])
-            x = np.array([r["delay_ticks"] for r in rs], dtype=float)
+            rs = sorted((r for r in study["runs"] if _label(r) == mk), key=lambda r: r[xkey])
+            x = np.array([r[xkey] for r in rs], dtype=float)
             y = np.array([np.nan if r["status"] == "diverged" or r["metrics"].get(key) is None
                           else r["metrics"][key] for r in rs], dtype=float)
             c = COLORS.get(mk)
@@ -433,13 +476,20 @@ def plot(study: dict, path) -> None:
             bottom = -top
         else:
             ax.set_yscale("log")
-        ax.set_xscale("symlog", linthresh=max(1, min(pos, default=1)), linscale=0.5)
-        ax.set_xlim(-0.6, max(delays + [1]) * 1.4)
-        ax.set_xticks(delays)
-        ax.set_xticklabels([str(d) for d in delays], fontsize=8, rotation=45 if len(delays) > 8 else 0)
+        if loss_x:
+            span = max(delays) - min(delays) or 1.0
+            ax.set_xlim(min(delays) - 0.05 * span, max(delays) + 0.05 * span)
+            ax.set_xticks(delays)
+            ax.set_xticklabels([f"{100 * p:g} %" for p in delays], fontsize=8)
+            ax.set_xlabel(f"Bernoulli loss on both master links, delay {study['delays_ticks'][0]} ticks each way")
+        else:
+            ax.set_xscale("symlog", linthresh=max(1, min(pos, default=1)), linscale=0.5)
+            ax.set_xlim(-0.6, max(delays + [1]) * 1.4)
+            ax.set_xticks(delays)
+            ax.set_xticklabels([str(d) for d in delays], fontsize=8, rotation=45 if len(delays) > 8 else 0)
+            ax.set_xlabel("delay each way master ↔ slave [ticks = ms at 1 kHz]")
         ax.minorticks_off()
         ax.set_ylim(bottom, top)
-        ax.set_xlabel("delay each way master ↔ slave [ticks = ms at 1 kHz]")
         ax.set_title(label, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)
     handles = [Line2D([], [], color=COLORS.get(mk), marker=STYLES.get(mk, ("o", "-"))[0],
@@ -452,27 +502,33 @@ def plot(study: dict, path) -> None:
                 Line2D([], [], ls="--", color="0.5", label="paper-level bound")]
     fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
     lo = study["loss"]
-    fig.suptitle(f"delay study: {study['ticks']} ticks per run, "
-                 + (f"Bernoulli loss p = {lo['p']:g} on both master links" if lo["kind"] != "none" else "no loss")
-                 + " (lock-step reference runs)", fontsize=11)
+    if loss_x:
+        head = f"loss study: {study['ticks']} ticks per run, channel seed {lo['seed']}"
+    else:
+        head = f"delay study: {study['ticks']} ticks per run, " + (
+            f"Bernoulli loss p = {lo['p']:g} on both master links" if lo["kind"] != "none" else "no loss")
+    fig.suptitle(head + " (lock-step reference runs)", fontsize=11)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def _print_summary(study: dict) -> None:
-    print(f"delay study ({study['note']})")
-    print(f"{'line':15s} {'delay':>6s} {'status':13s} {'force rms':>10s} {'pos rms':>9s} "
+    loss_x = study.get("x") == "loss_p"
+    print(f"{study.get('study', 'delay')} study ({study['note']})")
+    print(f"{'line':15s} {'loss' if loss_x else 'delay':>6s} {'status':13s} {'force rms':>10s} {'pos rms':>9s} "
           f"{'pos/cmd':>8s} {'transp rms':>10s} {'E_ch min':>9s}")
     for r in study["runs"]:
         m, c = r["metrics"], r["checks"]
         f = lambda v: "-" if v is None else f"{v:.3g}"   # noqa: E731
-        print(f"{_label(r):15s} {r['delay_ticks']:6d} {r['status']:13s} {f(m.get('force_err_rms_n')):>10s} "
+        at = f"{r['loss_p']:6g}" if loss_x else f"{r['delay_ticks']:6d}"
+        print(f"{_label(r):15s} {at} {r['status']:13s} {f(m.get('force_err_rms_n')):>10s} "
               f"{f(m.get('pos_err_rms_mm')):>9s} {f(c.get('pos_cmd_err_rms_mm')):>8s} "
               f"{f(m.get('transparency_err_rms_n')):>10s} {f(m.get('channel_energy_min_j')):>9s}")
+    unit = " loss" if loss_x else " ticks"
     for mk, s in study["summary"].items():
-        print(f"{mk}: within the bounds up to {s['ok_up_to_ticks']} ticks; each bound first exceeded "
+        print(f"{mk}: within the bounds up to {s['ok_up_to_ticks']}{unit}; each bound first exceeded "
               f"at {s['first_degraded_ticks']}; stops working (lost contact or diverged) from "
-              f"{s['stops_working_ticks']} ticks (lost contact: {s['first_lost_contact_ticks']}, "
+              f"{s['stops_working_ticks']}{unit} (lost contact: {s['first_lost_contact_ticks']}, "
               f"diverged: {s['first_diverged_ticks']})")
 
 
@@ -482,12 +538,21 @@ def main(args) -> int:
     from common import config
     g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
     what = g("what", "delay")
-    if what != "delay":
-        print(f"teleop study: unknown study {what!r} (only 'delay')", file=sys.stderr)
+    if what not in ("delay", "loss"):
+        print(f"teleop study: unknown study {what!r} (delay or loss)", file=sys.stderr)
         return 2
     scenario_path = str(g("scenario", DEFAULT_SCENARIO))
     sc = config.load(scenario_path)
-    delays = parse_delays(g("delays", DEFAULT_DELAYS))
+    losses = None
+    if what == "loss":
+        losses = parse_losses(g("losses", DEFAULT_LOSSES))
+        delays = parse_delays(g("delays", LOSS_STUDY_DELAY))
+        if g("loss", 0.0):
+            raise ValueError("--loss: a loss study sweeps --losses")
+    else:
+        if g("losses") is not None:
+            raise ValueError("--losses: only for teleop study loss")
+        delays = parse_delays(g("delays", DEFAULT_DELAYS))
     schemes = parse_schemes(g("schemes")) if g("schemes") is not None else None
     # with --schemes one paper line (the scenario's master) unless --master says otherwise
     masters = parse_masters(g("master", sc.master.kind if schemes else DEFAULT_MASTERS))
@@ -498,9 +563,9 @@ def main(args) -> int:
     study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
                         ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
                         keep_records=bool(g("keep_records", False)), scenario_path=scenario_path,
-                        schemes=schemes, force=force)
+                        schemes=schemes, force=force, losses=losses)
     _print_summary(study)
-    print(f"wrote {out / 'study.json'} and {out / 'delay_study.png'} ({study['wall_time_s']:.1f} s)")
+    print(f"wrote {out / 'study.json'} and {out / figure_name(study)} ({study['wall_time_s']:.1f} s)")
     return 0
 
 

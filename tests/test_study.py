@@ -94,3 +94,42 @@ def test_argument_parsing():
     # main() accepts a namespace with only some of the arguments (the rest default)
     ns = argparse.Namespace(what="other")
     assert study.main(ns) == 2
+
+
+def test_loss_study_rows_agree_with_the_delay_study(result, tmp_path):
+    """`teleop study loss` at the delay study's delay and loss gives the same run (same
+    scenario, same channel seed: equal metrics), and loss 0 is a different run; rows carry
+    loss_p and the figure is loss_study.png."""
+    _, s = result
+    p = argparse.ArgumentParser()
+    study.add_arguments(p)
+    args = p.parse_args(["--delays", "20", "--master", "ideal", "--losses", "0.05,0",
+                         "--ticks", str(TICKS), "--out", str(tmp_path), "--quiet"])
+    args.what = "loss"
+    assert study.main(args) == 0
+    ls = json.loads((tmp_path / "study.json").read_text())
+    assert ls["study"] == "loss" and ls["x"] == "loss_p" and ls["losses"] == [0.0, 0.05]
+    assert (tmp_path / "loss_study.png").stat().st_size > 10_000
+    rows = {r["loss_p"]: r for r in ls["rows"]}
+    assert set(rows) == {0.0, 0.05} and all(r["delay_ticks"] == 20 for r in rows.values())
+    ref = next(r for r in s["runs"] if r["master"] == "ideal" and r["delay_ticks"] == 20)
+    got = next(r for r in ls["runs"] if r["loss_p"] == 0.05)
+    assert got["metrics"] == ref["metrics"]
+    assert rows[0.0]["force_err_rms_n"] != rows[0.05]["force_err_rms_n"]
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["loss", "--losses", "0,1.5"], "--losses"),
+    (["loss", "--losses", "0,x"], "--losses"),
+    (["loss", "--delays", "0,5"], "--delays"),
+    (["delay", "--losses", "0.1"], "--losses"),
+    (["loss", "--loss", "0.1"], "--loss"),
+])
+def test_loss_study_bad_arguments_name_the_option(argv, key, tmp_path):
+    p = argparse.ArgumentParser()
+    p.add_argument("what")
+    study.add_arguments(p)
+    args = p.parse_args(argv + ["--out", str(tmp_path), "--quiet", "--ticks", "50"])
+    with pytest.raises(ValueError, match=key):
+        study.main(args)
+    assert not (tmp_path / "study.json").exists()
