@@ -82,7 +82,7 @@ def main(node_class, argv=None) -> int:
     try:
         sc = config.load(args.scenario)
         from .schema import check_wire
-        check_wire(sc)
+        check_wire(sc, args.joint_io)
         if args.ticks:
             sc = config.with_ticks(sc, args.ticks)
     except config.ScenarioError as e:

@@ -360,8 +360,10 @@ class ProcessRunner:
         # machine lets the other side run ahead by up to the longest pause
         max_lead = (5 + 2 * max(L.plant_to_slave, L.slave_to_plant, L.master_to_slave, L.slave_to_master)
                     + (MAX_PAUSE_TICKS if self.mode == "realtime" else 0))
+        types = schema.scenario_types(self.sc)
         for spec in n.inputs:
             key, mt, attr = LINKS[spec.link]
+            mt = types[mt.name]
             sub = self.link_buses.get(spec.link, bus).subscriber(key, mode="fifo", depth=4096)
             model = ChannelModel(getattr(self.sc.channel, attr), spec.link, self.sc.run.period_s)
             # every link bus's subscription can wake its own blocked recv (the watchdog's
@@ -370,6 +372,7 @@ class ProcessRunner:
         self.pubs = {}
         for link in n.outputs:
             key, mt, _ = LINKS[link]
+            mt = types[mt.name]
             self.pubs[link] = (self.link_buses.get(link, bus).publisher(key, congestion="block"),
                                schema.Codec(mt, self.run_id))
         self.ctl_sub = bus.subscriber("ctl/events", mode="fifo", depth=256)

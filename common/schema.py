@@ -167,19 +167,50 @@ class SchemeFeedback(NamedTuple):
 
 TYPES = {t.code: t for t in (JOINT_STATE, JOINT_COMMAND, MASTER_COMMAND, SLAVE_FEEDBACK, GROUND_TRUTH,
                              SCHEME_COMMAND, SCHEME_FEEDBACK, FORCE_SENSOR)}
+BY_NAME = {t.name: t for t in TYPES.values()}
 
 
-def check_wire(sc) -> None:
-    """Raise ``ScenarioError`` when a scenario's messages do not fit this wire format: the
-    payloads above (and the CAN frames of docs/can.md) carry 2 joints and a planar task
-    space, so the three-process path runs the 2-link planar arm only; every other arm runs
-    in-process (``teleop sim``)."""
-    if not sc.is_paper_arm:
+def _fields(mt: MessageType, n: int, dim: int) -> MessageType:
+    """``mt`` for an arm of n joints and a dim-D task space: each vector field (``name_0``,
+    ``name_1``) repeated over the joints (``q``, ``qd``, ``tau``) or the task space (the
+    rest), the scalars as they are; n = dim = 2 gives ``mt`` itself."""
+    spec, seen = [], set()
+    for f, b in zip(mt.fields, mt.bounds):
+        stem, _, idx = f.rpartition("_")
+        if not idx.isdigit():
+            spec.append((f, b))
+        elif stem not in seen:
+            seen.add(stem)
+            m = n if stem.split("_")[0] in ("q", "qd", "tau") else dim
+            spec += [(f"{stem}_{i}", b) for i in range(m)]
+    return _mt(mt.code, mt.name, spec)
+
+
+def message_types(n: int = 2, dim: int = 2) -> dict[str, MessageType]:
+    """{message name: its type} for an arm of ``n`` joints in a ``dim``-D task space (the
+    three-process path of the n-joint arms, docs/wire.md): the same codes and order, the
+    vectors sized to the arm.  A receiver checks the size, so processes of two different
+    arms cannot talk (the run id already keeps them apart)."""
+    if (n, dim) == (2, 2):
+        return dict(BY_NAME)
+    return {name: _fields(t, n, dim) for name, t in BY_NAME.items()}
+
+
+def scenario_types(sc) -> dict[str, MessageType]:
+    """``message_types`` of a scenario's arm."""
+    return message_types(sc.n, sc.arm.dim)
+
+
+def check_wire(sc, joint_io: str = "zenoh") -> None:
+    """Raise ``ScenarioError`` when a scenario's messages do not fit the joint I/O: Zenoh
+    carries any arm (``message_types``); the CAN frames of docs/can.md carry 2 joints, so the
+    CAN joint I/O (``can``, ``virtual``, ``socketcan``) runs the 2-link planar arm only."""
+    if joint_io != "zenoh" and not sc.is_paper_arm:
         from .config import ScenarioError
         raise ScenarioError(
-            f"arm: the three-process path carries 2 joints and a 2-D task space (schema "
-            f"version {SCHEMA_VERSION}); this arm has {sc.n} joints and a {sc.arm.dim}-D task "
-            "space: run it in-process with `teleop sim`")
+            f"arm: the CAN joint I/O (--joint-io {joint_io}) carries 2 joints and a 2-D task "
+            f"space (docs/can.md); this arm has {sc.n} joints and a {sc.arm.dim}-D task space: "
+            "use the Zenoh joint I/O")
 
 
 class Decoded(NamedTuple):

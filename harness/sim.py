@@ -94,7 +94,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
         sc = config.with_ticks(sc, ticks)
     if joint_io != "zenoh":          # the CAN frames carry 2 joints
         from common.schema import check_wire
-        check_wire(sc)
+        check_wire(sc, joint_io)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.json").write_text(json.dumps(config.to_dict(sc), indent=1))

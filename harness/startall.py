@@ -147,7 +147,7 @@ def main(args) -> int:
     from common import config
     from common.schema import DecodeError, check_wire, decode_control
     sc = config.load(args.scenario)           # fail fast on a bad scenario, naming the key
-    check_wire(sc)
+    check_wire(sc, getattr(args, "joint_io", "zenoh"))
     run_id = args.run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid() % 10000}"
     out = Path(args.out or f"runs/{run_id}")
     out.mkdir(parents=True, exist_ok=True)

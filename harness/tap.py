@@ -106,11 +106,24 @@ def resolve(target: str, transport: str = "unixsock", allow_remote: bool = False
             "source": source}
 
 
-def _key_table(run_id: str):
-    """{key under the prefix: Codec}: the data streams of common.nodes.LINKS."""
+def _key_table(run_id: str, run_dir: Path | None = None):
+    """{key under the prefix: Codec}: the data streams of common.nodes.LINKS, sized to the
+    run's arm when its ``scenario.json`` is there (docs/wire.md), else the paper's."""
     from common.nodes import LINKS
-    from common.schema import Codec
-    return {key: Codec(mt, run_id) for key, mt, _delay in LINKS.values()}
+    from common.schema import Codec, message_types, scenario_types
+    types = message_types()
+    sj = Path(run_dir) / "scenario.json" if run_dir is not None else None
+    if sj is not None and sj.exists():
+        import json
+
+        import msgspec
+
+        from common import config
+        try:
+            types = scenario_types(msgspec.convert(json.loads(sj.read_text()), type=config.Scenario))
+        except (ValueError, TypeError, OSError, msgspec.ValidationError, config.ScenarioError):
+            pass                      # the paper's sizes; a mismatch shows as size rejections
+    return {key: Codec(types[mt.name], run_id) for key, mt, _delay in LINKS.values()}
 
 
 def _fmt(v: float) -> str:
@@ -227,7 +240,7 @@ class Tap:
             raise TapError(str(e), 2) from None
         run_id = where["run_id"]
         prefix = f"teleop/{run_id}/"
-        codecs = _key_table(run_id)
+        codecs = _key_table(run_id, where["run_dir"])
         q: collections.deque = collections.deque()
         threads, subs = [], []
         stop = threading.Event()

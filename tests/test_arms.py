@@ -202,10 +202,55 @@ def test_urdf_file_loads_from_the_scenario(tmp_path, panda_dict):
     assert "2 joints cannot move the tip in a 3-D task space" in msg
 
 
-def test_three_process_path_refuses_other_arms():
-    with pytest.raises(config.ScenarioError, match="arm: the three-process path carries 2 joints"):
-        check_wire(config.load(SCENARIOS / "planar3.toml"))
-    check_wire(config.load(PAPER))
+def test_the_can_joint_io_refuses_other_arms_naming_the_key():
+    for jio in ("can", "virtual", "socketcan"):
+        with pytest.raises(config.ScenarioError, match=f"arm: the CAN joint I/O \\(--joint-io {jio}\\) carries 2 joints"):
+            check_wire(config.load(SCENARIOS / "planar3.toml"), jio)
+    check_wire(config.load(SCENARIOS / "planar3.toml"))          # Zenoh carries any arm
+    check_wire(config.load(PAPER), "can")
+
+
+def test_message_types_are_sized_to_the_arm():
+    from common import schema
+    assert schema.message_types(2, 2) == schema.BY_NAME             # the paper's wire, unchanged
+    t = schema.message_types(7, 3)
+    assert t["joint_state"].fields == tuple(f"q_rad_{i}" for i in range(7)) + ("plant_safe",)
+    assert t["joint_command"].fields == tuple(f"tau_nm_{i}" for i in range(7))
+    assert t["master_command"].fields == ("x_m_m_0", "x_m_m_1", "x_m_m_2", "xd_m_m_s_0", "xd_m_m_s_1",
+                                          "xd_m_m_s_2", "lambda_sd_n")
+    assert len(t["slave_feedback"].fields) == 1 + 3 * 3 + 1
+    assert all(t[k].code == schema.BY_NAME[k].code for k in t)
+    # a receiver of one arm's message rejects another arm's by its size
+    a = schema.Codec(t["joint_state"], "r")
+    b = schema.Codec(schema.message_types(3, 2)["joint_state"], "r")
+    with pytest.raises(schema.DecodeError) as e:
+        a.decode(b.encode(1, 0, 0, (0.1, 0.2, 0.3, 0.0)))
+    assert e.value.reason == "size"
+
+
+@pytest.mark.parametrize("name, ticks", [("planar3", 80), ("panda_plane", 40)])
+def test_lockstep_three_processes_equal_the_reference_for_other_arms(name, ticks, tmp_path):
+    """`teleop start --mode lockstep` of an n-joint arm (3 joints planar; 7 joints, 3-D task
+    space) equals the in-process reference bit for bit, with nothing rejected."""
+    import json
+    import subprocess
+    import sys
+
+    from harness import sim
+    from harness.compare import diff_runs
+    scen = SCENARIOS / f"{name}.toml"
+    run = tmp_path / "mp"
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--ticks",
+                        str(ticks), "--out", str(run), "--no-figures", "--scenario", str(scen)],
+                       capture_output=True, text=True, timeout=300, start_new_session=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    sim.run_reference(config.load(scen), tmp_path / "ref", progress=False, ticks=ticks)
+    d, n, only = diff_runs(tmp_path / "ref", run)
+    assert n == ticks and only == [] and len(d) > 50
+    assert {k: v for k, v in d.items() if v != 0.0} == {}
+    for p in ("plant", "slave", "master"):
+        meta = json.loads((run / f"meta_{p}.json").read_text())
+        assert all(not v["rejected"] for v in meta["timing"]["inputs"].values()), meta["timing"]["inputs"]
 
 
 # --------------------------------------------------------------------------- n-joint cores
