@@ -453,19 +453,19 @@ def plot(study: dict, path) -> None:
                           else r["metrics"][key] for r in rs], dtype=float)
             c = COLORS.get(mk)
             mrk, ls = STYLES.get(mk, ("o", "-"))
-            ax.plot(x, y, marker=mrk, ls=ls, color=c, label=mk, ms=5 if im == 0 else 4, lw=1.4)
+            main_line, = ax.plot(x, y, marker=mrk, ls=ls, color=c, label=mk, ms=5 if im == 0 else 4, lw=1.4)
             if key == "pos_err_rms_mm":
                 yc = np.array([np.nan if r["status"] == "diverged" or r["checks"].get("pos_cmd_err_rms_mm") is None
                                else r["checks"]["pos_cmd_err_rms_mm"] for r in rs], dtype=float)
                 ax.plot(x, yc, ls=":", color=c, lw=1.3)
+            div = [i for i, r in enumerate(rs) if r["status"] == "diverged"]
+            if energy:            # every run's value: diverged runs' channels too
+                y = np.array([np.nan if r["metrics"].get(key) is None else r["metrics"][key] for r in rs])
+                main_line.set_ydata(y)
+                div = []
             lost = [i for i, r in enumerate(rs) if r["status"] == "lost_contact"]
             if lost:
                 ax.plot(x[lost], y[lost], "D", mfc="none", mec="k", ms=11, mew=1.5)
-            div = [i for i, r in enumerate(rs) if r["status"] == "diverged"]
-            if energy:            # every run's value: diverged runs' channels too
-                ye = np.array([np.nan if r["metrics"].get(key) is None else r["metrics"][key] for r in rs])
-                ax.lines[-1].set_ydata(ye)
-                div = []
             if div:   # one row per master at the top of the panel
                 ax.plot(x[div], np.full(len(div), top / 1.8 ** (im + 1)), "X", color=c, ms=10, mec="k")
         if key in BOUNDS:
