@@ -362,12 +362,29 @@ class HumanPath(_S, kw_only=True):
 
 class Force(_S, kw_only=True):
     """Desired contact force: ``paper`` is (87), lambda_sd = base + amplitude
-    cos(0.8 pi t/t_f) sin(1.6 pi t/t_f), held after t_f; ``constant`` is base."""
+    cos(0.8 pi t/t_f) sin(1.6 pi t/t_f), held after t_f; ``constant`` is base;
+    ``multisine`` (a small excitation for frequency responses, ``teleop study
+    transparency``): base until ``start_s``, then base + (amplitude / n) sum_i sin(2 pi f_i
+    (t - start_s) + phi_i) with the n = ``n_freqs`` frequencies f_i = m_i ``f_min_hz``
+    (integers m_i log-spaced from 1 to ``f_max_hz / f_min_hz``: the signal repeats every
+    1 / f_min_hz) and Schroeder's phases phi_i = -pi i (i - 1) / n."""
 
-    kind: Literal["paper", "constant"] = "paper"
+    kind: Literal["paper", "constant", "multisine"] = "paper"
     base_n: NonNeg = 20.0
     amplitude_n: float = 40.0
     t_f_s: Pos = 10.0
+    f_min_hz: Pos = 0.5
+    f_max_hz: Pos = 50.0
+    n_freqs: Annotated[int, msgspec.Meta(ge=1, le=200)] = 12
+    start_s: NonNeg = 2.0
+
+    def __post_init__(self):
+        if self.kind == "multisine":
+            _need(self.f_max_hz > self.f_min_hz, "f_max_hz",
+                  f"must be above f_min_hz ({self.f_max_hz} <= {self.f_min_hz})")
+            _need(self.f_max_hz <= 250.0, "f_max_hz", "at most 250 Hz (a quarter of the 1 kHz tick rate)")
+            _need(abs(self.amplitude_n) <= self.base_n, "amplitude_n",
+                  "a multisine's amplitude at most base_n (the operator never pulls)")
 
 
 class Human(_S, kw_only=True):

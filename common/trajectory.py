@@ -63,15 +63,41 @@ def make_path(cfg):
     return LinePath(cfg.start_m, cfg.end_m, cfg.duration_s)
 
 
+def multisine_plan(cfg) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The frequencies (integer multiples m_i of f_min, log-spaced, distinct) and Schroeder
+    phases of a ``multisine`` force (``config.Force``)."""
+    top = max(1, int(cfg.f_max_hz / cfg.f_min_hz + 1e-9))
+    n = min(cfg.n_freqs, top)
+    ms: list[int] = []
+    for i in range(n):
+        m = round(top ** (i / (n - 1))) if n > 1 else 1
+        m = max(m, ms[-1] + 1 if ms else 1)
+        ms.append(m)
+    ms = [m for m in ms if m <= top] or [1]
+    k = len(ms)
+    return (tuple(m * cfg.f_min_hz for m in ms),
+            tuple(-math.pi * i * (i - 1) / k for i in range(1, k + 1)))
+
+
 class DesiredForce:
     """(87): lambda_sd(t) = base + amplitude cos(0.8 pi t/t_f) sin(1.6 pi t/t_f) for
     t <= t_f, its value at t_f afterwards (``kind = "paper"``), or ``base`` (constant)."""
 
     def __init__(self, cfg):
         self.kind, self.b, self.a, self.tf = cfg.kind, cfg.base_n, cfg.amplitude_n, cfg.t_f_s
+        if self.kind == "multisine":
+            self.t0 = cfg.start_s
+            self.freqs, self.phases = multisine_plan(cfg)
+            self.w = tuple(2.0 * math.pi * f for f in self.freqs)
+            self.ai = self.a / len(self.freqs)
 
     def __call__(self, t: float) -> float:
         if self.kind == "constant":
             return self.b
+        if self.kind == "multisine":
+            if t < self.t0:
+                return self.b
+            s = t - self.t0
+            return self.b + self.ai * sum(math.sin(w * s + p) for w, p in zip(self.w, self.phases))
         s = min(t, self.tf) / self.tf
         return self.b + self.a * math.cos(0.8 * math.pi * s) * math.sin(1.6 * math.pi * s)

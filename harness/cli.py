@@ -158,8 +158,9 @@ def main(argv=None) -> int:
     add_arguments(nn)
     nn.set_defaults(fn=dispatch)
     sd = sub.add_parser("study", help="studies (delay: sweep the master<->slave delay; loss: the loss "
-                                      "on both master links at one delay; reference runs)")
-    sd.add_argument("what", choices=["delay", "loss"])
+                                      "on both master links at one delay; transparency: Z_t against "
+                                      "Z_e over frequency; reference runs)")
+    sd.add_argument("what", choices=["delay", "loss", "transparency"])
     from .study import add_arguments as study_args
     study_args(sd)
     sd.set_defaults(fn=lambda a: __import__("harness.study", fromlist=["main"]).main(a))

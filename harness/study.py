@@ -83,6 +83,13 @@ def add_arguments(p) -> None:
     p.add_argument("--losses", default=None,
                    help=f"study loss: loss probabilities, comma-separated (default {DEFAULT_LOSSES}); "
                         f"the delay is --delays (one value, default {LOSS_STUDY_DELAY})")
+    p.add_argument("--amplitude", type=float, default=None, metavar="N",
+                   help="study transparency: the multisine's amplitude on lambda_sd [N] (default 2)")
+    p.add_argument("--f-min", type=float, default=None, metavar="HZ",
+                   help="study transparency: lowest frequency, also the spacing (default 0.5)")
+    p.add_argument("--f-max", type=float, default=None, metavar="HZ",
+                   help="study transparency: highest frequency (default 50)")
+    p.add_argument("--n-freqs", type=int, default=None, help="study transparency: frequencies (default 12)")
     p.add_argument("--seed", type=int, default=1, help="channel seed (default 1)")
     p.add_argument("--out", help="output directory (default runs/delay-study)")
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
@@ -538,9 +545,12 @@ def main(args) -> int:
     from common import config
     g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
     what = g("what", "delay")
-    if what not in ("delay", "loss"):
-        print(f"teleop study: unknown study {what!r} (delay or loss)", file=sys.stderr)
+    if what not in ("delay", "loss", "transparency"):
+        print(f"teleop study: unknown study {what!r} (delay, loss or transparency)", file=sys.stderr)
         return 2
+    if what == "transparency":
+        from .transparency import main as transparency
+        return transparency(args, g)
     scenario_path = str(g("scenario", DEFAULT_SCENARIO))
     sc = config.load(scenario_path)
     losses = None
