@@ -13,7 +13,9 @@ once, naming it.  Each cell is ``harness.study.run_one`` (the study's metrics, c
 status) in ``DIR/cells/<id>/``; a cell whose ``result.json`` exists is skipped, so an
 interrupted sweep resumes where it stopped.  The results: ``DIR/sweep.json``,
 ``DIR/sweep.csv`` and ``DIR/sweep.md`` (one row per cell).  ``--jobs N`` runs N cells at once
-in local worker processes.  Not yet: lock-step three-process cells and a cluster engine.
+in local worker processes; ``--cluster tcp://HOST:PORT`` runs them as tasks on an existing
+Dask distributed cluster instead (the ``cluster`` extra; harness/cluster.py), with the same
+cell directories, resuming and tables.  Not yet: lock-step three-process cells.
 """
 from __future__ import annotations
 
@@ -26,6 +28,8 @@ import time
 from pathlib import Path
 
 from common.config import DEFAULT_SCENARIO
+
+from . import cluster as _cluster
 
 COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
            "channel_energy_min_j")
@@ -44,6 +48,9 @@ def add_arguments(p) -> None:
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
     p.add_argument("--out", help="sweep directory (default runs/sweep); resumed when it exists")
     p.add_argument("--jobs", type=int, default=1, help="cells in parallel (local processes, default 1)")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="run the cells on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead "
+                        "of local processes (--jobs is then unused)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -127,14 +134,16 @@ def cell_id(i: int, cell: dict) -> str:
 
 
 def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, jobs: int = 1,
-          progress: bool = True) -> dict:
-    """Run (or resume) the sweep in ``out``; returns the sweep dictionary."""
+          progress: bool = True, cluster: str | None = None) -> dict:
+    """Run (or resume) the sweep in ``out``, on the Dask scheduler at ``cluster`` if given;
+    returns the sweep dictionary."""
     from common import config
 
     from .study import run_many
     if ticks is not None:
         base = config.with_ticks(base, ticks)
     cells = grid(base, sets, seeds)              # everything validated before any run
+    client = _cluster.connect(cluster) if cluster else None     # a bad address: before any write
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ids = [cell_id(i, c) for i, c in enumerate(cells)]
@@ -155,12 +164,33 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
     def done(i, res):
         cid, c = todo[i]
         (out / "cells" / cid / "result.json").write_text(json.dumps(res, indent=1))
+        (out / "cells" / cid / "error.txt").unlink(missing_ok=True)     # a failed earlier try
         if bar is not None:
             bar.update(1)
 
-    run_many([(c["scenario"], str(out / "cells" / cid / "run")) for cid, c in todo], jobs, done)
+    failures = []
+
+    def failed(i, message, detail):
+        cid, _ = todo[i]
+        (out / "cells" / cid / "error.txt").write_text(detail)
+        failures.append(f"{cid}: {message}")
+
+    runs = [(c["scenario"], str(out / "cells" / cid / "run")) for cid, c in todo]
+    if client is None:
+        run_many(runs, jobs, done)
+    else:
+        try:
+            _cluster.run_many(client, [(cid, *r) for (cid, _), r in zip(todo, runs)], done, failed)
+        finally:
+            client.close()
     if bar is not None:
         bar.close()
+    if failures:
+        more = f"; and {len(failures) - 10} more" if len(failures) > 10 else ""
+        raise _cluster.ClusterError(
+            f"{len(failures)} of {len(todo)} cells failed on the cluster {cluster} (tracebacks in "
+            f"their cells/<id>/error.txt; a resumed sweep runs them again): "
+            + "; ".join(failures[:10]) + more)
     rows = []
     for cid, c in zip(ids, cells):
         r = json.loads((out / "cells" / cid / "result.json").read_text())
@@ -193,8 +223,8 @@ def main(args) -> int:
     out = Path(args.out or "runs/sweep")
     try:
         res = sweep(sc, args.sets, out, seeds=args.seeds, ticks=args.ticks, jobs=args.jobs,
-                    progress=not args.quiet)
-    except SweepError as e:
+                    progress=not args.quiet, cluster=args.cluster)
+    except (SweepError, _cluster.ClusterError) as e:
         print(f"teleop sweep: error: {e}", file=sys.stderr)
         return 2
     print((out / "sweep.md").read_text(), end="")
