@@ -599,24 +599,28 @@ class Scenario(_S, kw_only=True):
         return self.arm.kind == "planar" and self.arm.n == 2
 
 
-def loads(text: str | bytes, source: str = "<string>") -> Scenario:
+def loads(text: str | bytes, source: str = "<string>", fmt: str = "toml") -> Scenario:
+    """A scenario from TOML text (or ``fmt = "json"``: the JSON of ``to_dict``)."""
     if isinstance(text, str):
         text = text.encode()
+    decode = msgspec.json.decode if fmt == "json" else msgspec.toml.decode
     try:
-        return msgspec.toml.decode(text, type=Scenario)
+        return decode(text, type=Scenario)
     except msgspec.ValidationError as e:
         raise ScenarioError(f"{source}: {e}") from None
     except msgspec.DecodeError as e:
-        raise ScenarioError(f"{source}: not valid TOML: {e}") from None
+        raise ScenarioError(f"{source}: not valid {fmt.upper()}: {e}") from None
 
 
 def load(path: str | Path) -> Scenario:
+    """A scenario file: TOML, or (``.json``) the JSON a run directory's ``scenario.json``
+    holds, so a recorded run can be run again as it was."""
     p = Path(path)
     try:
         data = p.read_bytes()
     except OSError as e:
         raise ScenarioError(f"{p}: cannot read scenario: {e.strerror}") from None
-    return loads(data, str(p))
+    return loads(data, str(p), "json" if p.suffix.lower() == ".json" else "toml")
 
 
 def to_dict(sc: Scenario) -> dict:

@@ -26,13 +26,14 @@ class ClusterError(RuntimeError):
     cluster; the message says which."""
 
 
-def run_cell(sc_dict: dict, keep_records: bool = False) -> tuple[dict, dict[str, bytes]]:
+def run_cell(sc_dict: dict, keep_records: bool = False,
+             mode: str = "reference") -> tuple[dict, dict[str, bytes]]:
     """On a worker: ``run_one`` of the scenario; (its result, {path in the run dir: bytes})."""
     from .study import run_one
     tmp = Path(tempfile.mkdtemp(prefix="teleop-cell-"))
     try:
         run = tmp / "run"
-        res = run_one(sc_dict, str(run), keep_records)
+        res = run_one(sc_dict, str(run), keep_records, mode)
         files = {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
         return res, files
     finally:
@@ -57,7 +58,8 @@ def connect(address: str, timeout: float = CONNECT_TIMEOUT_S) -> Any:
 
 
 def run_many(client: Any, cells: list[tuple[str, dict, str]], done: Callable[[int, dict], None],
-             failed: Callable[[int, str, str], None], keep_records: bool = False) -> None:
+             failed: Callable[[int, str, str], None], keep_records: bool = False,
+             mode: str = "reference") -> None:
     """Each (name, scenario dict, run dir) as one task on the client's cluster; as each ends
     (in completion order), its run dir written here and ``done(i, result)``, or
     ``failed(i, one-line message, traceback)``."""
@@ -65,7 +67,7 @@ def run_many(client: Any, cells: list[tuple[str, dict, str]], done: Callable[[in
     if not cells:
         return
     tag = uuid.uuid4().hex[:8]
-    futs = {client.submit(run_cell, sc, keep_records, key=f"teleop-sweep-{name}-{tag}"): i
+    futs = {client.submit(run_cell, sc, keep_records, mode, key=f"teleop-sweep-{name}-{tag}"): i
             for i, (name, sc, _) in enumerate(cells)}
     for fu in as_completed(futs, loop=client.loop):
         i = futs.pop(fu)

@@ -237,12 +237,43 @@ KEEP = ("pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n"
         "channel_energy_final_j")
 
 
-def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
-    """One run of the study (picklable arguments: runs in a worker process too)."""
+LOCKSTEP_TIMEOUT_S = 1800.0    # one lock-step cell (three processes) at most
+
+
+def _run_lockstep(sc, d: Path) -> str | None:
+    """The three processes in lock-step on ``sc`` (``teleop start --mode lockstep``, its own
+    run id) into ``d``; None, or why the run did not complete (its verdict aside: a run that
+    ends ``degraded`` or in a safety stop has its metrics like any other)."""
+    import subprocess
+
+    from common import config
+    d.mkdir(parents=True, exist_ok=True)
+    scen = d.parent / "scenario_in.json"
+    scen.write_text(json.dumps(config.to_dict(sc)))
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--scenario", str(scen),
+           "--out", str(d), "--no-figures"]
+    root = Path(__file__).resolve().parent.parent
+    try:
+        r = subprocess.run(cmd, cwd=str(root), capture_output=True, text=True, stdin=subprocess.DEVNULL,
+                           timeout=LOCKSTEP_TIMEOUT_S, start_new_session=True)
+    except subprocess.TimeoutExpired:
+        return f"the lock-step run did not end within {LOCKSTEP_TIMEOUT_S:g} s"
+    if not (d / "metrics.json").exists():
+        tail = (r.stderr or r.stdout).strip().splitlines()[-3:]
+        return f"teleop start --mode lockstep exited {r.returncode}: " + " | ".join(tail)
+    return None
+
+
+def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False, mode: str = "reference") -> dict:
+    """One run of the study (picklable arguments: runs in a worker process too): the
+    in-process reference run, or with ``mode = "lockstep"`` the three processes in lock-step
+    (equal to it bit for bit; slower: it checks the multi-process path)."""
     import msgspec
 
     from common import config
     from . import report, sim
+    if mode not in ("reference", "lockstep"):
+        raise ValueError(f"mode {mode!r}: reference or lockstep")
     sc = msgspec.convert(sc_dict, type=config.Scenario)
     d = Path(run_dir)
     if d.exists():
@@ -252,7 +283,10 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)       # NaN/overflow in diverged runs
         try:
-            sim.run_reference(sc, d, progress=False)
+            if mode == "lockstep":
+                error = _run_lockstep(sc, d)
+            else:
+                sim.run_reference(sc, d, progress=False)
         except Exception as e:                                # divergence can raise anywhere
             error = f"{type(e).__name__}: {e}"
         try:
@@ -263,10 +297,10 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False) -> dict:
             error = error or f"{type(e).__name__}: {e}"
     status, reason = classify(metrics, checks, error)
     if not keep_record:
-        for p in d.glob("record*.arrows"):
+        for p in list(d.glob("record*.arrows")) + list(d.glob("timing_*.arrows")):
             p.unlink()
     return {"status": status, "reason": reason, "metrics": metrics or {}, "checks": checks or {},
-            "wall_time_s": time.perf_counter() - t0}
+            "wall_time_s": time.perf_counter() - t0, "mode": mode}
 
 
 def _label(r: dict) -> str:
@@ -275,19 +309,20 @@ def _label(r: dict) -> str:
     return r.get("label", r["master"])
 
 
-def run_many(cells: list[tuple[dict, str]], jobs: int, done, keep_records: bool = False) -> None:
+def run_many(cells: list[tuple[dict, str]], jobs: int, done, keep_records: bool = False,
+             mode: str = "reference") -> None:
     """``run_one`` of each (scenario dict, run dir), in ``jobs`` worker processes (spawned)
     or in this one; ``done(i, result)`` as each finishes (in completion order)."""
     if jobs > 1 and len(cells) > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_one, c[0], c[1], keep_records): i for i, c in enumerate(cells)}
+            futs = {ex.submit(run_one, c[0], c[1], keep_records, mode): i for i, c in enumerate(cells)}
             for fu in as_completed(futs):
                 done(futs[fu], fu.result())
     else:
         for i, c in enumerate(cells):
-            done(i, run_one(c[0], c[1], keep_records))
+            done(i, run_one(c[0], c[1], keep_records, mode))
 
 
 def _summary(runs: list[dict], masters: list[str], x: str = "delay_ticks") -> dict:

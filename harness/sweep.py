@@ -15,7 +15,13 @@ interrupted sweep resumes where it stopped.  The results: ``DIR/sweep.json``,
 ``DIR/sweep.csv`` and ``DIR/sweep.md`` (one row per cell).  ``--jobs N`` runs N cells at once
 in local worker processes; ``--cluster tcp://HOST:PORT`` runs them as tasks on an existing
 Dask distributed cluster instead (the ``cluster`` extra; harness/cluster.py), with the same
-cell directories, resuming and tables.  Not yet: lock-step three-process cells.
+cell directories, resuming and tables.  ``--mode lockstep`` runs every cell as the three
+processes in lock-step (``teleop start --mode lockstep``: equal to the reference run bit for
+bit, and much slower; it exercises the multi-process path), its scenario kept as
+``cells/<id>/scenario_in.json``.  The table is also written as ``sweep.parquet``, and
+``sweep.png`` plots the headline errors against the first swept key (one line per value of
+the others, the mean over seeds with their range, a cross for a cell that did not hold
+contact).
 """
 from __future__ import annotations
 
@@ -51,6 +57,10 @@ def add_arguments(p) -> None:
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="run the cells on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead "
                         "of local processes (--jobs is then unused)")
+    p.add_argument("--mode", choices=("reference", "lockstep"), default="reference",
+                   help="each cell: the in-process reference run (default) or the three processes "
+                        "in lock-step")
+    p.add_argument("--no-figures", action="store_true", help="no sweep.png")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -134,7 +144,8 @@ def cell_id(i: int, cell: dict) -> str:
 
 
 def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, jobs: int = 1,
-          progress: bool = True, cluster: str | None = None) -> dict:
+          progress: bool = True, cluster: str | None = None, mode: str = "reference",
+          figures: bool = True) -> dict:
     """Run (or resume) the sweep in ``out``, on the Dask scheduler at ``cluster`` if given;
     returns the sweep dictionary."""
     from common import config
@@ -177,10 +188,11 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
 
     runs = [(c["scenario"], str(out / "cells" / cid / "run")) for cid, c in todo]
     if client is None:
-        run_many(runs, jobs, done)
+        run_many(runs, jobs, done, mode=mode)
     else:
         try:
-            _cluster.run_many(client, [(cid, *r) for (cid, _), r in zip(todo, runs)], done, failed)
+            _cluster.run_many(client, [(cid, *r) for (cid, _), r in zip(todo, runs)], done, failed,
+                              mode=mode)
         finally:
             client.close()
     if bar is not None:
@@ -200,7 +212,8 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
         row.update({k: m.get(k) for k in COLUMNS if k not in row})
         rows.append(row)
     keys = list(dict.fromkeys(k for c in cells for k in c["params"]))
-    res = {"sweep": {"sets": list(sets), "seeds": seeds, "ticks": base.run.ticks, "keys": keys},
+    res = {"sweep": {"sets": list(sets), "seeds": seeds, "ticks": base.run.ticks, "keys": keys,
+                     "mode": mode},
            "cells": len(cells), "ran": len(todo), "skipped": len(cells) - len(todo),
            "wall_time_s": time.perf_counter() - t0, "rows": rows}
     (out / "sweep.json").write_text(json.dumps(res, indent=1))
@@ -214,7 +227,101 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
     md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     md += ["| " + " | ".join(fmt(r.get(k)) for k in cols) + " |" for r in rows]
     (out / "sweep.md").write_text("\n".join(md) + "\n")
+    write_parquet(rows, cols, out / "sweep.parquet")
+    if figures:
+        plot(res, out / "sweep.png")
     return res
+
+
+def write_parquet(rows: list[dict], cols: list[str], path) -> None:
+    """The table as parquet: a column of numbers stays numeric (bool as bool), any other as
+    text (a key swept over strings and numbers)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    arrays = {}
+    for c in cols:
+        vals = [r.get(c) for r in rows]
+        kinds = {type(v) for v in vals if v is not None}
+        if kinds <= {bool}:
+            arrays[c] = pa.array(vals, type=pa.bool_())
+        elif kinds <= {int}:
+            arrays[c] = pa.array(vals, type=pa.int64())
+        elif kinds <= {int, float}:
+            arrays[c] = pa.array([None if v is None else float(v) for v in vals], type=pa.float64())
+        else:
+            arrays[c] = pa.array([None if v is None else str(v) for v in vals], type=pa.string())
+    pq.write_table(pa.table(arrays), path)
+
+
+PLOT_METRICS = (("force_err_rms_n", "force error rms [N]"),
+                ("transparency_err_rms_n", "transparency error rms [N]"),
+                ("pos_err_rms_mm", "position error rms [mm]"),
+                ("channel_energy_min_j", "channel energy min [J]"))
+
+
+def plot(res: dict, path) -> None:
+    """The headline errors against the first swept key: one line per combination of the
+    other keys, the mean over seeds with its min-max range shaded; a cross at the panel's
+    top for a cell that did not hold contact (its errors describe a failed run)."""
+    import math
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    # one axis per --set (tied keys take the same value: the first names them)
+    keys = [parse_set(t)[0][0] for t in res["sweep"]["sets"]]
+    rows = res["rows"]
+    if not keys or not rows:
+        return
+    xk, others = keys[0], keys[1:]
+    xs = list(dict.fromkeys(r[xk] for r in rows))
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xs)
+    xs = sorted(xs) if numeric else xs
+    pos = {v: (v if numeric else i) for i, v in enumerate(xs)}
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(tuple(r[k] for k in others), []).append(r)
+    fig, axes = plt.subplots(1, len(PLOT_METRICS), figsize=(4.6 * len(PLOT_METRICS), 4.4),
+                             constrained_layout=True)
+    cmap = plt.get_cmap("tab10")
+    for ax, (m, title) in zip(axes, PLOT_METRICS):
+        for gi, (g, rs) in enumerate(groups.items()):
+            c = cmap(gi % 10)
+            line_x, mean, lo, hi, bad = [], [], [], [], []
+            for v in xs:
+                cell = [r for r in rs if r[xk] == v]
+                if not cell:
+                    continue
+                if any(not r["stable"] for r in cell):
+                    bad.append(pos[v])
+                vals = [r[m] for r in cell if r["stable"] and isinstance(r.get(m), (int, float))
+                        and math.isfinite(r[m])]
+                if vals:
+                    line_x.append(pos[v])
+                    mean.append(sum(vals) / len(vals))
+                    lo.append(min(vals))
+                    hi.append(max(vals))
+            label = ", ".join(f"{k} = {x}" for k, x in zip(others, g)) or "all cells"
+            ax.plot(line_x, mean, "o-", color=c, ms=4, label=label)
+            if res["sweep"]["seeds"] > 1 and line_x:
+                ax.fill_between(line_x, lo, hi, color=c, alpha=0.2)
+            if bad:
+                ax.plot(bad, [1.0] * len(bad), "X", color=c, ms=9, mec="k",
+                        transform=ax.get_xaxis_transform(), clip_on=False)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(" + ".join(parse_set(res["sweep"]["sets"][0])[0]))
+        if not numeric:
+            ax.set_xticks(range(len(xs)))
+            ax.set_xticklabels([str(v) for v in xs], fontsize=8)
+        ax.grid(True, alpha=0.3)
+    if len(groups) > 1:
+        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center",
+                   ncol=min(4, len(groups)), fontsize=8, frameon=False)
+    fig.suptitle(f"teleop sweep: {len(rows)} cells, {res['sweep']['seeds']} seed(s), "
+                 f"{res['sweep']['ticks']} ticks, {res['sweep']['mode']} runs (x: contact not held)",
+                 fontsize=10)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main(args) -> int:
@@ -223,11 +330,13 @@ def main(args) -> int:
     out = Path(args.out or "runs/sweep")
     try:
         res = sweep(sc, args.sets, out, seeds=args.seeds, ticks=args.ticks, jobs=args.jobs,
-                    progress=not args.quiet, cluster=args.cluster)
+                    progress=not args.quiet, cluster=args.cluster, mode=getattr(args, "mode", "reference"),
+                    figures=not getattr(args, "no_figures", False))
     except (SweepError, _cluster.ClusterError) as e:
         print(f"teleop sweep: error: {e}", file=sys.stderr)
         return 2
     print((out / "sweep.md").read_text(), end="")
     print(f"{res['cells']} cells ({res['ran']} run, {res['skipped']} already done) in "
-          f"{res['wall_time_s']:.1f} s: {out / 'sweep.csv'}, {out / 'sweep.md'}, {out / 'sweep.json'}")
+          f"{res['wall_time_s']:.1f} s: {out / 'sweep.csv'}, {out / 'sweep.md'}, {out / 'sweep.json'}, "
+          f"{out / 'sweep.parquet'}" + ("" if getattr(args, "no_figures", False) else f", {out / 'sweep.png'}"))
     return 0

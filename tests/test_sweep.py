@@ -57,3 +57,46 @@ def test_resume_skips_finished_cells(tmp_path):
     assert all(r["status"] in ("ok", "degraded") for r in rows)
     assert json.loads((out / "sweep.json").read_text())["cells"] == 3
     assert (out / "sweep.md").read_text().count("\n") == 2 + 3
+
+
+def test_lockstep_cells_equal_the_reference_cells_and_the_outputs(tmp_path):
+    """--mode lockstep runs each cell as three processes; its metrics equal the reference
+    cell's exactly (TDPA with delays: the lock-step equality of the nodes themselves is
+    tests/test_multiprocess.py's); the parquet table holds what the CSV does, typed; the
+    figure is written."""
+    import pyarrow.parquet as pq
+    sets = ["scheme.kind=tdpa"]
+    base = config.replace(BASE, links=config.Links(master_to_slave=4, slave_to_master=3))
+    ref = sweep.sweep(base, sets, tmp_path / "ref", ticks=300, progress=False, figures=False)
+    ls = sweep.sweep(base, sets, tmp_path / "ls", ticks=300, progress=False, mode="lockstep")
+    assert ls["sweep"]["mode"] == "lockstep" and ls["cells"] == 1
+    for a, b in zip(ref["rows"], ls["rows"]):
+        assert a == b, (a, b)
+    for cid in (r["cell"] for r in ls["rows"]):
+        run = tmp_path / "ls" / "cells" / cid / "run"
+        assert {p.name for p in run.glob("meta_*.json")} == {"meta_plant.json", "meta_slave.json",
+                                                                "meta_master.json"}
+        res = json.loads((run.parent / "result.json").read_text())
+        assert res["mode"] == "lockstep"
+        assert config.load(run.parent / "scenario_in.json").run.ticks == 300
+    t = pq.read_table(tmp_path / "ls" / "sweep.parquet").to_pylist()
+    assert [r["cell"] for r in t] == [r["cell"] for r in ls["rows"]]
+    assert t[0]["scheme.kind"] == "tdpa" and t[0]["seed"] == 1
+    assert t[0]["force_err_rms_n"] == ls["rows"][0]["force_err_rms_n"] and isinstance(t[0]["stable"], bool)
+    assert (tmp_path / "ls" / "sweep.png").stat().st_size > 10_000
+    assert not (tmp_path / "ref" / "sweep.png").exists()
+
+
+def test_a_json_scenario_loads_as_its_toml(tmp_path):
+    """A run directory's scenario.json runs again as it was; a bad value names its key."""
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps(config.to_dict(BASE)))
+    assert config.load(p) == BASE
+    d = config.to_dict(BASE)
+    d["links"]["master_to_slave"] = -1
+    p.write_text(json.dumps(d))
+    with pytest.raises(config.ScenarioError, match="links.master_to_slave"):
+        config.load(p)
+    p.write_text("{")
+    with pytest.raises(config.ScenarioError, match="not valid JSON"):
+        config.load(p)

@@ -85,15 +85,15 @@ def test_cluster_cells_equal_local_and_resume(dask_cluster, tmp_path, capsys):
     assert again["rows"][:4] == local["rows"]
 
 
-def _boom(sc_dict: dict, keep_records: bool = False):
+def _boom(sc_dict: dict, keep_records: bool = False, mode: str = "reference"):
     """A task that raises for the cells of delay 3 (runs on a worker)."""
     if sc_dict["links"]["master_to_slave"] == 3:
         raise RuntimeError("boom in the cell")
     from harness.cluster import run_cell
-    return run_cell(sc_dict, keep_records)
+    return run_cell(sc_dict, keep_records, mode)
 
 
-def _die(sc_dict: dict, keep_records: bool = False):
+def _die(sc_dict: dict, keep_records: bool = False, mode: str = "reference"):
     """A task that kills its worker process."""
     os._exit(3)
 
