@@ -71,6 +71,8 @@ def parse(name: str, argv=None):
     p.add_argument("--viewer", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None,
                    metavar="URL", help="stream to a running rerun viewer (default URL: the local "
                    "viewer's); without it the process writes <name>.rrd after the run")
+    p.add_argument("--no-rerun", action="store_true",
+                   help="no <name>.rrd after the run (the records alone: a faster wrap-up)")
     return p.parse_args(argv)
 
 
@@ -160,7 +162,7 @@ def main(node_class, argv=None) -> int:
         node = node_class(sc)
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer,
-                               link_buses=link_buses, host_stall=args.host_stall)
+                               rerun=not args.no_rerun, link_buses=link_buses, host_stall=args.host_stall)
         log(f"{name}: pid {os.getpid()}, run {args.run_id}, {args.mode}, listening on {eps[name]}")
         summary = runner.run()
         t = summary["timing"]

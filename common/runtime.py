@@ -315,7 +315,7 @@ class ProcessRunner:
     def __init__(self, node: Node, sc, run_id: str, run_dir: Path, mode: str, bus,
                  peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
                  phase: float | None = None, log=print, sched: dict | None = None,
-                 link_buses: dict | None = None, viewer: str | None = None,
+                 link_buses: dict | None = None, viewer: str | None = None, rerun: bool = True,
                  host_stall: str = "pause", host_stall_ms: float = HOST_STALL_MS):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
@@ -332,6 +332,7 @@ class ProcessRunner:
         # whose subscriptions can recv, drain, wake and close)
         self.link_buses = link_buses or {}
         self.viewer = viewer
+        self.rerun = rerun          # False: no <name>.rrd after the run
         if host_stall not in ("pause", "fail"):
             raise ValueError(f"host_stall must be pause or fail, got {host_stall!r}")
         self.host_stall, self.host_stall_ns = host_stall, int(host_stall_ms * 1e6)
@@ -852,7 +853,7 @@ class ProcessRunner:
         try:                       # the rerun recording, off the real-time path
             if live is not None:
                 live.close()
-            else:
+            elif self.rerun:
                 from .viz import export_process
                 export_process(self.dir, node.name, self.run_id, self.sc)
         except Exception as e:

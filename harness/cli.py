@@ -148,6 +148,8 @@ def main(argv=None) -> int:
     st.add_argument("--pin", action="store_true",
                     help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
     st.add_argument("--no-figures", action="store_true", help="metrics only, no PNG figures")
+    st.add_argument("--no-rerun", action="store_true",
+                    help="no rerun recording (<process>.rrd, recording.rrd) after the run: a faster wrap-up")
     st.set_defaults(fn=lambda a: __import__("harness.startall", fromlist=["main"]).main(a))
     f = sub.add_parser("faults", help="inject faults (killed processes, bad messages, lost links) and report")
     f.add_argument("--scenario", default=str(DEFAULT_SCENARIO))

@@ -29,6 +29,8 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
         c += ["--ticks", str(args.ticks)]
     if args.viewer:
         c += ["--viewer"]
+    if getattr(args, "no_rerun", False):
+        c += ["--no-rerun"]
     c += ["--rt", getattr(args, "rt", "auto"), "--host-stall", getattr(args, "host_stall", "pause")]
     if args.sched_fifo:
         c += ["--sched-fifo", str(args.sched_fifo)]
@@ -334,7 +336,7 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
             "scheduling": {p: m.get("scheduling") for p, m in metas.items()},
             "keep_awake": keep_awake}
     (out / "run.json").write_text(json.dumps(info, indent=1))
-    rrds = [str(out / f"{p}.rrd") for p in NAMES if (out / f"{p}.rrd").exists()]
+    rrds = [str(out / f"{p}.rrd") for p in NAMES if (out / f"{p}.rrd").exists()]   # none: --no-rerun
     if len(rrds) > 1:
         try:
             subprocess.run([sys.executable, "-m", "rerun", "rrd", "merge", "-o", str(out / "recording.rrd")]

@@ -251,7 +251,7 @@ def _run_lockstep(sc, d: Path) -> str | None:
     scen = d.parent / "scenario_in.json"
     scen.write_text(json.dumps(config.to_dict(sc)))
     cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--scenario", str(scen),
-           "--out", str(d), "--no-figures"]
+           "--out", str(d), "--no-figures", "--no-rerun"]
     root = Path(__file__).resolve().parent.parent
     try:
         r = subprocess.run(cmd, cwd=str(root), capture_output=True, text=True, stdin=subprocess.DEVNULL,

@@ -248,6 +248,7 @@ def test_lockstep_three_processes_equal_the_reference_for_other_arms(name, ticks
     d, n, only = diff_runs(tmp_path / "ref", run)
     assert n == ticks and only == [] and len(d) > 50
     assert {k: v for k, v in d.items() if v != 0.0} == {}
+    assert (run / "recording.rrd").stat().st_size > 0        # the default: a rerun recording
     for p in ("plant", "slave", "master"):
         meta = json.loads((run / f"meta_{p}.json").read_text())
         assert all(not v["rejected"] for v in meta["timing"]["inputs"].values()), meta["timing"]["inputs"]

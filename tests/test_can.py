@@ -696,7 +696,7 @@ def test_socketcan_three_process_lockstep_equals_quantised_reference(tmp_path):
     ticks = 200
     out = tmp_path / "socketcan"
     cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--joint-io", "socketcan",
-           "--ticks", str(ticks), "--out", str(out), "--no-figures", "--scenario", str(paper)]
+           "--ticks", str(ticks), "--out", str(out), "--no-figures", "--no-rerun", "--scenario", str(paper)]
     env = dict(os.environ)
     if _vcan.INSIDE:
         # the emulated CPU: generous start-up bounds, and the in-loop recorder (the ring

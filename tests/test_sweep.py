@@ -76,6 +76,7 @@ def test_lockstep_cells_equal_the_reference_cells_and_the_outputs(tmp_path):
         run = tmp_path / "ls" / "cells" / cid / "run"
         assert {p.name for p in run.glob("meta_*.json")} == {"meta_plant.json", "meta_slave.json",
                                                                 "meta_master.json"}
+        assert not list(run.glob("*.rrd"))                       # --no-rerun: no recording
         res = json.loads((run.parent / "result.json").read_text())
         assert res["mode"] == "lockstep"
         assert config.load(run.parent / "scenario_in.json").run.ticks == 300
