@@ -234,16 +234,29 @@ class PlanarArm:
             J = ((-l0 * sn[0] - l1 * sn[1], -l1 * sn[1]), (l0 * cs[0] + l1 * cs[1], l1 * cs[1]))
             jd = (-(l0 * cs[0] * w0 + l1 * cs[1] * w1), -(l0 * sn[0] * w0 + l1 * sn[1] * w1))
             return ArmTerms(H, N, x, J, jd)
-        Ma = [[M[a][b] * (cs[a] * cs[b] + sn[a] * sn[b]) for b in range(n)] for a in range(n)]
+        rn = range(n)
+        Ma = [[0.0] * n for _ in rn]          # symmetric: each product computed once
+        for a in rn:
+            Ma_a, Mr, ca_, sa_ = Ma[a], M[a], cs[a], sn[a]
+            for b in range(a, n):
+                Ma_a[b] = Ma[b][a] = Mr[b] * (ca_ * cs[b] + sa_ * sn[b])
         H = _suffix2(Ma)
-        ca = [sum(M[a][b] * (sn[a] * cs[b] - cs[a] * sn[b]) * thd[b] * thd[b] for b in range(n))
-              + self.g0 * self._G[a] * cs[a] for a in range(n)]
-        N = tuple(v + di * qdi for v, di, qdi in zip(_suffix(ca), self.d, qd))
-        x = (sum(li * c for li, c in zip(self.l, cs)), sum(li * s_ for li, s_ in zip(self.l, sn)))
-        J = self.jacobian(q)
-        jd = (-sum(li * c * w * w for li, c, w in zip(self.l, cs, thd)),
-              -sum(li * s_ * w * w for li, s_, w in zip(self.l, sn, thd)))
-        return ArmTerms(H, N, x, J, jd)
+        w2 = [w * w for w in thd]
+        g0, G = self.g0, self._G
+        ca = [sum([M[a][b] * (sn[a] * cs[b] - cs[a] * sn[b]) * w2[b] for b in rn])
+              + g0 * G[a] * cs[a] for a in rn]
+        N = tuple([v + di * qdi for v, di, qdi in zip(_suffix(ca), self.d, qd)])
+        ll = self.l
+        x = (sum([li * c for li, c in zip(ll, cs)]), sum([li * s_ for li, s_ in zip(ll, sn)]))
+        jx, jy = [0.0] * n, [0.0] * n         # self.jacobian(q) on the sines and cosines above
+        sx = sy = 0.0
+        for a in range(n - 1, -1, -1):
+            sx -= ll[a] * sn[a]
+            sy += ll[a] * cs[a]
+            jx[a], jy[a] = sx, sy
+        jd = (-sum([li * c * w * w for li, c, w in zip(ll, cs, thd)]),
+              -sum([li * s_ * w * w for li, s_, w in zip(ll, sn, thd)]))
+        return ArmTerms(H, N, x, (tuple(jx), tuple(jy)), jd)
 
 
     # ---------------------------------------------------------------- n-joint path (numpy)
@@ -251,14 +264,20 @@ class PlanarArm:
         """``terms`` as numpy arrays (H, N, x, J, Jdot qd): the interface of the n-joint
         cores, shared with ``common.pinarm.PinArm``."""
         import numpy as np
-        t = self.terms(tuple(float(v) for v in q), tuple(float(v) for v in qd))
+        t = self.terms(_floats(q), _floats(qd))
         return (np.array(t.H), np.array(t.N), np.array(t.x), np.array(t.J), np.array(t.Jdot_qd))
 
     def fkj(self, q):
         """(x, J) as numpy arrays (n-joint path)."""
         import numpy as np
-        q = tuple(float(v) for v in q)
+        q = _floats(q)
         return np.array(self.fk(q)), np.array(self.jacobian(q))
+
+
+def _floats(v) -> Vec:
+    """A numpy vector or a sequence as a tuple of Python floats."""
+    tolist = getattr(v, "tolist", None)
+    return tuple(tolist()) if tolist is not None else tuple(float(x) for x in v)
 
 
 def _suffix(v: list[float]) -> Vec:

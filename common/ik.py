@@ -28,11 +28,17 @@ class RedundantIK:
         self.mu2 = damping * damping
         self.tol = tol_m
         self.max_iter = max_iter
-        self._Im = np.eye(arm.dim)
+        self._mu2I = self.mu2 * np.eye(arm.dim)
+        self._key = None                 # q.tobytes() of the last solution, its x(q) and J(q):
+        self._xq = None                  # the next call's seed is usually that solution
 
     def _pinv_times(self, J, v):
         """J^+ v without forming J^+ (one m x m Cholesky solve)."""
-        return J.T @ spd_solve(J @ J.T + self.mu2 * self._Im, v)
+        return J.T @ spd_solve(J @ J.T + self._mu2I, v)
+
+    def _solved(self, q, xq, J):
+        self._key, self._xq, self.last_J = q.tobytes(), xq, J
+        return q
 
     def solve(self, x, seed):
         """q with x(q) = x to ``tol_m`` from ``seed``; raises ValueError when Newton does
@@ -40,7 +46,7 @@ class RedundantIK:
         x = np.asarray(x, dtype=float)
         q = np.array(seed, dtype=float)
         arm = self.arm
-        xq, J = arm.fkj(q)
+        xq, J = (self._xq, self.last_J) if q.tobytes() == self._key else arm.fkj(q)
         if self.k0:     # the null-space step and the first Newton step in one solve:
             d = self.k0 * (self.q_rest - q)          # (I - J^+ J) d + J^+ e = d + J^+ (e - J d)
             q = q + d + self._pinv_times(J, (x - xq) - J @ d)
@@ -48,14 +54,12 @@ class RedundantIK:
         for _ in range(self.max_iter):
             err = x - xq
             if float(err @ err) <= self.tol * self.tol:
-                self.last_J = J
-                return q
+                return self._solved(q, xq, J)
             q = q + self._pinv_times(J, err)
             xq, J = arm.fkj(q)
         err = x - xq
         if float(err @ err) <= (1e3 * self.tol) ** 2:
-            self.last_J = J
-            return q
+            return self._solved(q, xq, J)
         raise ValueError(f"no inverse kinematics for the tip at {tuple(np.round(x, 4))} m "
                          f"(residual {np.sqrt(err @ err):.3g} m)")
 

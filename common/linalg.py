@@ -60,9 +60,19 @@ def norm(x: Vec) -> float:
 def spd_solve(a, b):
     """Solve ``a x = b`` for a small symmetric positive definite numpy matrix (Cholesky,
     LAPACK dposv: a fraction of ``numpy.linalg.solve``'s per-call cost); ``b`` may hold
-    several right-hand sides as columns."""
-    from scipy.linalg.lapack import dposv
-    _, x, info = dposv(a, b)
+    several right-hand sides as columns.  Only the upper triangle of ``a`` is read."""
+    _, x, info = (_dposv or _lapack())(a, b)
     if info != 0:
         raise ZeroDivisionError(f"matrix not positive definite (LAPACK dposv info {info})")
     return x
+
+
+_dposv = None
+
+
+def _lapack():
+    """scipy's dposv, imported on first use (the 2-link path never loads scipy)."""
+    global _dposv
+    from scipy.linalg.lapack import dposv
+    _dposv = dposv
+    return dposv

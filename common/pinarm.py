@@ -27,6 +27,14 @@ import pinocchio as pin
 
 REPO = Path(__file__).resolve().parent.parent
 
+# the algorithms of the hot path as module globals (one attribute look-up less per call)
+_crba, _nle, _fk = pin.crba, pin.nonLinearEffects, pin.forwardKinematics
+_jacobians, _placement = pin.computeJointJacobians, pin.updateFramePlacement
+_frame_jacobian, _classical_acc = pin.getFrameJacobian, pin.getFrameClassicalAcceleration
+_frame_velocity = pin.getFrameVelocity
+_all_terms, _kkt = pin.computeAllTerms, pin.forwardDynamics
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
 
 class PinArm:
     """A Pinocchio model of a serial arm with a tip point; see the module docstring."""
@@ -53,17 +61,19 @@ class PinArm:
         gv = (0.0, 0.0, -float(gravity)) if gravity_vector is None else gravity_vector
         self.model.gravity.linear = np.array(gv, dtype=float)
         self._zero = np.zeros(self.n)
-        self._LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        M = _crba(self.model, self.data, pin.neutral(self.model) + 0.5)
+        self._crba_full = bool(np.array_equal(M, M.T))  # Pinocchio >= 3 fills both triangles
         self._upper = np.triu(np.ones((self.n, self.n)))          # CRBA fills the upper triangle
         self._strict = np.triu(np.ones((self.n, self.n)), 1)
 
     # ---------------------------------------------------------------- kinematics
-    def _tip(self):
-        """Tip position and 3 x n Jacobian after the kinematics of data are up to date."""
-        oMf = self.data.oMf[self.fid]
-        J6 = pin.getFrameJacobian(self.model, self.data, self.fid, self._LWA)
+    # Every call below is one Pinocchio algorithm; the frame placement is taken from
+    # ``updateFramePlacement``'s return value (indexing ``data.oMf`` converts the whole
+    # vector of frames to Python, ~30 us a call), and no result is copied twice.
+    def _tip(self, oMf, J6):
+        """Tip position and 3 x n Jacobian from the tip frame's placement and 6 x n Jacobian."""
         if not self._has_offset:
-            return oMf.translation.copy(), J6[:3].copy()
+            return oMf.translation.copy(), J6[:3]
         r = oMf.rotation @ self.offset
         # v_tip = v_frame + w x r = v_frame - [r]x w
         J = J6[:3] - _skew(r) @ J6[3:]
@@ -71,14 +81,12 @@ class PinArm:
 
     def fkj(self, q):
         """(x [m], J [m/rad]) at q."""
-        q = np.asarray(q, dtype=float)
-        pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacement(self.model, self.data, self.fid)
-        return self._tip()
+        model, data = self.model, self.data
+        _jacobians(model, data, np.asarray(q, dtype=float))
+        return self._tip(_placement(model, data, self.fid), _frame_jacobian(model, data, self.fid, _LWA))
 
     def fk(self, q) -> tuple[float, ...]:
-        x, _ = self.fkj(q)
-        return tuple(float(v) for v in x)
+        return tuple(self.fkj(q)[0].tolist())
 
     def jacobian(self, q):
         return self.fkj(q)[1]
@@ -89,22 +97,43 @@ class PinArm:
         model, data = self.model, self.data
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
-        M = pin.crba(model, data, q)
-        H = M * self._upper + (M * self._strict).T
-        N = pin.nonLinearEffects(model, data, q, qd) + self.d * qd
-        # kinematics at (q, qd, 0): the frame's classical acceleration is Jdot qd
-        pin.forwardKinematics(model, data, q, qd, self._zero)
-        pin.computeJointJacobians(model, data)          # from the placements just computed
-        pin.updateFramePlacement(model, data, self.fid)
-        x, J = self._tip()
-        acc = pin.getFrameClassicalAcceleration(model, data, self.fid, self._LWA)
+        H = _crba(model, data, q)
+        if not self._crba_full:          # Pinocchio < 3 fills the upper triangle only
+            H = H * self._upper + (H * self._strict).T
+        N = _nle(model, data, q, qd) + self.d * qd
+        _fk(model, data, q, qd, self._zero)   # kinematics at (q, qd, 0): the frame's
+        _jacobians(model, data)               # classical acceleration is Jdot qd
+        return (H, N) + self._tip_terms()
+
+    def _tip_terms(self):
+        """(x, J, Jdot qd) of the tip once placements, joint Jacobians, velocities and the
+        accelerations at qdd = 0 of data are up to date."""
+        model, data, fid = self.model, self.data, self.fid
+        oMf = _placement(model, data, fid)
+        x, J = self._tip(oMf, _frame_jacobian(model, data, fid, _LWA))
+        acc = _classical_acc(model, data, fid, _LWA)
         jdq = acc.linear.copy()
         if self._has_offset:
-            v = pin.getFrameVelocity(model, data, self.fid, self._LWA)
-            w = v.angular
-            r = data.oMf[self.fid].rotation @ self.offset
+            w = _frame_velocity(model, data, fid, _LWA).angular
+            r = oMf.rotation @ self.offset
             jdq = jdq + np.cross(acc.angular, r) + np.cross(w, np.cross(w, r))
-        return H, N, x, J, jdq
+        return x, J, jdq
+
+    # The constrained plant's evaluation in two calls: ``contact_terms`` runs Pinocchio's
+    # computeAllTerms (H, C qd + g, joint Jacobians and the kinematics at (q, qd, 0), the
+    # same numbers as crba, nonLinearEffects and forwardKinematics) and returns the tip's
+    # terms; ``contact_accel`` then solves the contact KKT system on those H and N in C++
+    # (Cholesky of H, one constraint row), in place of several numpy calls a stage.
+    def contact_terms(self, q, qd):
+        """(x, J, Jdot qd) at (q, qd), keeping H(q) and C qd + g for ``contact_accel``."""
+        _all_terms(self.model, self.data, q, qd)
+        return self._tip_terms()
+
+    def contact_accel(self, qd, tau, jphi, drift: float):
+        """(qdd, lambda) of H qdd + N = tau + jphi^T lambda with jphi qdd = -drift (one
+        scalar constraint, jphi 1 x n) at the (q, qd) of the last ``contact_terms``."""
+        qdd = _kkt(self.model, self.data, tau - self.d * qd, jphi[None], np.array((drift,)))
+        return qdd, float(self.data.lambda_c[0])
 
     def gravity(self, q):
         return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=float))

@@ -97,6 +97,8 @@ class Circle(_Planar):
 class Plane(_Planar):
     """Straight line through ``point_m`` with unit normal ``normal`` (pointing to the free side)."""
 
+    flat = True           # zero Hessian (the n-joint plant skips its curvature term)
+
     def __init__(self, point_m, normal):
         nx, ny = float(normal[0]), float(normal[1])
         nn = math.hypot(nx, ny)
@@ -207,6 +209,8 @@ def _unit3(v, what: str) -> np.ndarray:
 class Plane3(_Spatial):
     """Plane through ``point_m`` with unit normal ``normal`` (to the free side):
     phi = n . (x - p), a signed distance; zero Hessian."""
+
+    flat = True
 
     def __init__(self, point_m, normal):
         self.n = _unit3(normal, "normal")

@@ -203,6 +203,16 @@ class MasterStateN(NamedTuple):
     q_d: np.ndarray     # the human's desired joints of the last tick (the IK's seed)
 
 
+def tangent_normal_velocity(jv, jj: float, Kv, r, v_n: float):
+    """The solution u of the n x n system (Q K_vh + P) u = Q r + Jhat_v^+ v_n, with
+    P = Jhat_v^+ Jhat_v, Q = I - P, Jhat_v^+ = jv^T / jj (jj = |jv|^2) and K_vh = diag(Kv),
+    in closed form (O(n), no matrix): multiplied by jv the system reads jv u = v_n, so
+    K_vh u = y + c jv^T with y = Q r + Jhat_v^+ v_n and c fixed by that row."""
+    y = r + jv * ((v_n - float(jv @ r)) / jj)
+    yk, jk = y / Kv, jv / Kv
+    return yk + jk * ((v_n - float(jv @ yk)) / float(jv @ jk))
+
+
 class IdealMasterN(IdealMaster):
     """``IdealMaster`` for n joints and a task space of dimension m (2 or 3), numpy: the
     same tick (module docstring) with the virtual surface (26) phi_v = Jhat (x_m - x_sa) in
@@ -221,7 +231,6 @@ class IdealMasterN(IdealMaster):
         self.dim = arm.dim
         self.Kp, self.Kv, self.Ki = (np.array(v, dtype=float) for v in (K_ph, K_vh, K_ih))
         self.ik = RedundantIK(arm, q_rest, null_space_gain)
-        self._I = np.eye(arm.n)
 
     @classmethod
     def from_scenario(cls, sc):
@@ -235,9 +244,12 @@ class IdealMasterN(IdealMaster):
         z = np.zeros(self.n)
         return MasterStateN(q0, z, z, 0.0, 0.0, np.array(x_s0, dtype=float), q0)
 
+    _out = (None, None, None)        # (q.tobytes(), x(q), J(q)) of the last output
+
     def output(self, st, k: int) -> MasterCommand:
         x, J = self.arm.fkj(st.q)
-        return MasterCommand(tuple(x), tuple(J @ st.qd), self.force(k * self.dt))
+        self._out = (st.q.tobytes(), x, J)       # the next step starts from this state
+        return MasterCommand(tuple(x.tolist()), tuple((J @ st.qd).tolist()), self.force(k * self.dt))
 
     def step(self, st, fb: SlaveFeedback, k: int, render: bool = True):
         arm, dt = self.arm, self.dt
@@ -254,32 +266,35 @@ class IdealMasterN(IdealMaster):
         jhat = np.asarray(fb.jhat, dtype=float)
         lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
                  - self.kFih * st.dF_vd) / (self.kFv + self.kFh) if render else 0.0
-        xm, Jm = arm.fkj(st.q)
+        key, xm, Jm = self._out
+        if key != st.q.tobytes():
+            xm, Jm = arm.fkj(st.q)
         jv = jhat @ Jm                                                   # Jhat_v
         jj = float(jv @ jv)
         e = st.q - q_d
-        r = self.Kv * qd_d - self.Kp * e - self.Ki * st.int_e
+        pe, ie = self.Kp * e, self.Ki * st.int_e
+        r = self.Kv * qd_d - pe - ie
         xs = np.asarray(fb.x_s, dtype=float)
+        dxs = xs - st.x_sa
         if render:
-            v_n = self.eta * float(jhat @ (xs - st.x_sa))               # Jhat xd_sa
-            P = np.outer(jv, jv) / jj
-            Q = self._I - P
-            u = np.linalg.solve(Q * self.Kv + P, Q @ r + jv * (v_n / jj))   # not symmetric
+            v_n = self.eta * float(jhat @ dxs)                            # Jhat xd_sa
+            u = tangent_normal_velocity(jv, jj, self.Kv, r, v_n)
         else:
             u = r / self.Kv
         qn = st.q + dt * u
-        x_sa_n = st.x_sa + self.fa * (xs - st.x_sa)
+        x_sa_n = st.x_sa + self.fa * dxs
         if render:                                                       # pin to the virtual surface
             xn, Jn = arm.fkj(qn)
             g = jhat @ Jn
             qn = qn - g * (float(jhat @ (xn - x_sa_n)) / float(g @ g))
         phi_v = float(jhat @ (xm - st.x_sa))                             # (26)
-        h = self.Kp * e + self.Kv * (u - qd_d) + self.Ki * st.int_e     # human torque (34)
+        h = pe + self.Kv * (u - qd_d) + ie                               # human torque (34)
         fh = self.kFh * (lam_v - lam_sd) + self.kFih * st.dF_vd
         tau_h = h - jv * (float(jv @ h) / jj) + jv * fh
         gdt = dt if render else 0.0
         new = MasterStateN(qn, (qn - st.q) / dt, st.int_e + dt * e, st.dF_vd + gdt * (lam_v - lam_sd),
                            st.dF_vs + gdt * (lam_v - lam_hat), x_sa_n, q_d)
-        diag = (tuple(x_d) + tuple(q_d) + tuple(st.q) + tuple(xm) + (lam_sd, lam_v, st.dF_vd, st.dF_vs)
-                + tuple(st.x_sa) + (phi_v,) + tuple(tau_h) + (lam_hat,) + tuple(jhat) + tuple(xs))
+        diag = tuple(list(x_d) + q_d.tolist() + st.q.tolist() + xm.tolist()
+                     + [lam_sd, lam_v, st.dF_vd, st.dF_vs] + st.x_sa.tolist() + [phi_v]
+                     + tau_h.tolist() + [lam_hat] + jhat.tolist() + xs.tolist())
         return new, diag

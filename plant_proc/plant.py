@@ -236,6 +236,8 @@ class ContactPlantN(ContactPlant):
                  release_threshold: float = 0.0):
         self._setup(arm, surface, dt, substeps, alpha, beta, project, encoder_counts_per_rev,
                     release_threshold)
+        self._flat = bool(getattr(surface, "flat", False))      # Hess(phi) = 0 everywhere
+        self._kkt = hasattr(arm, "contact_accel")              # a Pinocchio arm
 
     def initial(self, q0) -> PlantState:
         x = self.arm.fk(q0)
@@ -243,23 +245,33 @@ class ContactPlantN(ContactPlant):
 
     def measure(self, st: PlantState):
         if not self.q_lsb:
-            return tuple(float(v) for v in st.q)
+            return tuple(st.q.tolist())
         lsb = self.q_lsb
         return tuple(round(float(qi) / lsb) * lsb for qi in st.q)
 
     def _accel_n(self, q, v, tau, contact):
         """(qdd, lambda, (x, phi, grad, phid)) at (q, v) under tau."""
-        H, N, x, J, jdq = self.arm.dyn(q, v)
         if not contact:
+            H, N = self.arm.dyn(q, v)[:2]
             return spd_solve(H, tau - N), 0.0, None
+        if self._kkt:                     # Pinocchio: terms and the KKT solve in C++
+            x, J, jdq = self.arm.contact_terms(q, v)
+        else:
+            H, N, x, J, jdq = self.arm.dyn(q, v)
         phi, g, Hs = self.surf.evaln(x)
         jphi = g @ J
-        xd = J @ v
-        W = spd_solve(H, np.column_stack((tau - N, jphi)))
-        a, w = W[:, 0], W[:, 1]
         phid = float(jphi @ v)
-        lam = -(float(jphi @ a) + float(g @ jdq) + float(xd @ Hs @ xd) + self.a2 * phid
-                + self.b2 * phi) / float(jphi @ w)
+        gj, curv = float(g @ jdq), 0.0                         # n^T Jdot qd, xd^T Hess(phi) xd
+        if not self._flat:
+            xd = J @ v
+            curv = float(xd @ Hs @ xd)
+        if self._kkt:                                          # drift = phidd - J_phi qdd
+            drift = gj + curv + self.a2 * phid + self.b2 * phi
+            a, lam = self.arm.contact_accel(v, tau, jphi, drift)
+            return a, lam, (x, phi, g, phid)
+        W = spd_solve(H, np.array((tau - N, jphi)).T)        # both solves on one factorisation
+        a, w = W[:, 0], W[:, 1]
+        lam = -(float(jphi @ a) + gj + curv + self.a2 * phid + self.b2 * phi) / float(jphi @ w)
         return a + w * lam, lam, (x, phi, g, phid)
 
     def constrained_accel(self, q, qd, tau, contact: bool = True):
@@ -289,12 +301,12 @@ class ContactPlantN(ContactPlant):
                     lam_start = lam
             else:
                 a, _, _ = acc(q, v, tau, False)
-            b, _, _ = acc(q + h2 * v, v + h2 * a, tau, contact)
-            u = v + h2 * a
-            c, _, _ = acc(q + h2 * u, v + h2 * b, tau, contact)
+            u = v + h2 * a                  # the stages' velocities, each computed once
+            b, _, _ = acc(q + h2 * v, u, tau, contact)
             w = v + h2 * b
-            d, _, _ = acc(q + h * w, v + h * c, tau, contact)
+            c, _, _ = acc(q + h2 * u, w, tau, contact)
             z = v + h * c
+            d, _, _ = acc(q + h * w, z, tau, contact)
             q = q + h6 * (v + 2.0 * u + 2.0 * w + z)
             v = v + h6 * (a + 2.0 * b + 2.0 * c + d)
             if not contact and self.surf.phi(self.arm.fk(q)) < 0.0:
@@ -305,8 +317,8 @@ class ContactPlantN(ContactPlant):
             phi0, g0, _ = self.surf.evaln(x0)
         else:
             x0, phi0, g0, _ = ev0
-        truth = (tuple(st.q) + tuple(st.qd) + tuple(x0) + (lam_start, phi0, 1.0 if st.contact else 0.0)
-                 + tuple(g0))
+        truth = tuple(st.q.tolist() + st.qd.tolist() + np.asarray(x0).tolist()
+                      + [lam_start, phi0, 1.0 if st.contact else 0.0] + g0.tolist())
         return PlantState(q, v, contact), truth
 
     def truth_columns(self) -> list[str]:

@@ -143,6 +143,7 @@ class SlaveControllerN(SlaveController):
         self.obs = GPIObserverN(arm, lambdas, dt)
         self.est = GradientEstimatorN(gamma, epsilon, dt)
         self.Kp, self.Kv, self.Ki = (np.array(v, dtype=float) for v in (K_ps, K_vs, K_is))
+        self._mKp = -self.Kp
         self.kF = float(k_Fis)
         self.ik = RedundantIK(arm, q_rest, null_space_gain)
         self.gcomp = bool(gravity_compensation)
@@ -182,7 +183,7 @@ class SlaveControllerN(SlaveController):
         e = q - q_sd
         i = self.Ki * st.int_e
         lam_sd = cmd.lambda_sd
-        tau = (-self.Kp * e - self.Kv * (obs.q2hat - qd_sd) - (i - jp * float(js @ i))
+        tau = (self._mKp * e - self.Kv * (obs.q2hat - qd_sd) - (i - jp * float(js @ i))
                - js * lam_sd + jp * (self.kF * st.dFbar))                   # (23)
         if self.gcomp:
             tau = tau + self.arm.gravity(q)
@@ -190,12 +191,15 @@ class SlaveControllerN(SlaveController):
         dFbar = st.dFbar + dt * (lam_hat - lam_sd)                         # (24)-(25)
         jhat = self.est.step(st.jhat, f, lam_hat)                          # (19)
         obs_new = self.obs.step(obs, q, tau, H, N)                         # (13)-(17)
-        xd_s = J @ obs.q2hat
-        fb = SlaveFeedback(lam_hat, tuple(st.jhat), tuple(xs), tuple(xd_s))
-        diag = (tuple(q) + tuple(obs.qhat) + tuple(obs.q2hat) + sum((tuple(z) for z in obs.z), ())
-                + (lam_hat,) + tuple(f) + tuple(st.jhat) + tuple(tau) + tuple(q_sd) + tuple(e)
-                + (st.dFbar,) + tuple(cmd.x_m) + tuple(cmd.xd_m) + (lam_sd, float(fails)))
-        return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tuple(tau), fb, diag
+        jh, tl = st.jhat.tolist(), tau.tolist()     # Python floats (faster to record and send)
+        fb = SlaveFeedback(lam_hat, tuple(jh), tuple(xs.tolist()), tuple((J @ obs.q2hat).tolist()))
+        zs = []
+        for z in obs.z:
+            zs += z.tolist()
+        diag = tuple(q.tolist() + obs.qhat.tolist() + obs.q2hat.tolist() + zs + [lam_hat]
+                     + f.tolist() + jh + tl + q_sd.tolist() + e.tolist() + [st.dFbar]) + (
+            tuple(cmd.x_m) + tuple(cmd.xd_m) + (lam_sd, float(fails)))
+        return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tuple(tl), fb, diag
 
 
 def _common_args(sc):

@@ -519,3 +519,71 @@ def test_mujoco_model_of_the_urdf_arm_is_pinocchios():
             mujoco.mj_forward(ps.model, ps.data)
             z = ps.data.geom_xmat[gid].reshape(3, 3)[:, 2]
             assert abs(float(z @ np.asarray(zaxis))) == pytest.approx(1.0, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- n-joint hot path
+def _panda():
+    return load_urdf_arm(model="panda", tip_frame="panda_hand_tcp",
+                         locked=("panda_finger_joint1", "panda_finger_joint2"),
+                         friction=(0.5, 0.5, 0.5, 0.5, 0.2, 0.2, 0.2), gravity=G0)
+
+
+def test_pinocchio_contact_step_equals_the_solve_on_dyn():
+    """The plant's Pinocchio path (``contact_terms``: computeAllTerms; ``contact_accel``: the
+    KKT solve in C++) gives dyn's x, J and Jdot qd and the qdd, lambda of the constrained
+    dynamics H qdd + N = tau + J_phi^T lambda, J_phi qdd = -drift solved on dyn's H and N,
+    to 1e-12 at random states."""
+    arm = _panda()
+    rng = np.random.default_rng(17)
+    for _ in range(10):
+        q, qd = rng.uniform(-2.0, 2.0, 7), rng.uniform(-2.0, 2.0, 7)
+        tau, drift = rng.uniform(-20.0, 20.0, 7), float(rng.uniform(-1.0, 1.0))
+        g = rng.normal(size=3)
+        g /= np.linalg.norm(g)
+        x, J, jdq = (v.copy() for v in arm.contact_terms(q, qd))
+        H, N, x0, J0, jdq0 = arm.dyn(q, qd)
+        np.testing.assert_array_equal(x, x0)
+        np.testing.assert_array_equal(J, J0)
+        np.testing.assert_array_equal(jdq, jdq0)
+        jphi = g @ J
+        arm.contact_terms(q, qd)
+        a, lam = arm.contact_accel(qd, tau, jphi, drift)
+        kkt = np.block([[H, -jphi[:, None]], [jphi[None], np.zeros((1, 1))]])
+        want = np.linalg.solve(kkt, np.concatenate((tau - N, [-drift])))
+        scale = max(1.0, float(np.abs(want).max()))
+        np.testing.assert_allclose(a, want[:7], rtol=0, atol=1e-12 * scale)
+        assert abs(lam - want[7]) <= 1e-12 * scale
+
+
+def test_master_closed_form_step_equals_the_n_by_n_solve():
+    """``tangent_normal_velocity`` solves (Q K_vh + P) u = Q r + Jhat_v^+ v_n as
+    numpy.linalg.solve does, to 1e-12."""
+    from master_proc.master import tangent_normal_velocity
+    rng = np.random.default_rng(5)
+    for n in (3, 7):
+        for _ in range(10):
+            jv, r = rng.normal(size=n), rng.normal(size=n)
+            Kv, v_n = rng.uniform(0.5, 5.0, n), float(rng.normal())
+            jj = float(jv @ jv)
+            P = np.outer(jv, jv) / jj
+            Q = np.eye(n) - P
+            want = np.linalg.solve(Q * Kv + P, Q @ r + jv * (v_n / jj))
+            got = tangent_normal_velocity(jv, jj, Kv, r, v_n)
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()))
+
+
+def test_ik_seeded_with_its_last_solution_reuses_its_kinematics_exactly():
+    """RedundantIK keeps x(q) and J(q) of its last solution for the next call seeded with it
+    (the slave's and the human's IK every tick): the same solutions as without that cache."""
+    from common.ik import RedundantIK
+    rest = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785)
+    warm, cold = RedundantIK(_panda(), rest), RedundantIK(_panda(), rest)
+    x0 = np.array(warm.arm.fk(rest))
+    qw = qc = np.array(rest)
+    for k in range(30):
+        x = x0 + 1e-3 * np.array([math.sin(0.1 * k), k * 0.01, math.cos(0.2 * k) - 1.0])
+        qw = warm.solve(x, qw)
+        cold._key = None                       # no cache: every call evaluates its seed
+        qc = cold.solve(x, qc.copy())
+        np.testing.assert_array_equal(qw, qc)
+        np.testing.assert_array_equal(warm.last_J, cold.last_J)
