@@ -260,9 +260,10 @@ class PlanarArm:
 
 
     # ---------------------------------------------------------------- n-joint path (numpy)
-    def dyn(self, q, qd):
+    def dyn(self, q, qd, jdq: bool = True):
         """``terms`` as numpy arrays (H, N, x, J, Jdot qd): the interface of the n-joint
-        cores, shared with ``common.pinarm.PinArm``."""
+        cores, shared with ``common.pinarm.PinArm`` (``jdq`` is for its sake: Jdot qd
+        comes with the other terms here)."""
         import numpy as np
         t = self.terms(_floats(q), _floats(qd))
         return (np.array(t.H), np.array(t.N), np.array(t.x), np.array(t.J), np.array(t.Jdot_qd))

@@ -92,8 +92,9 @@ class PinArm:
         return self.fkj(q)[1]
 
     # ---------------------------------------------------------------- dynamics
-    def dyn(self, q, qd):
-        """(H, N, x, J, Jdot qd) at (q, qd), numpy arrays; see the module docstring."""
+    def dyn(self, q, qd, jdq: bool = True):
+        """(H, N, x, J, Jdot qd) at (q, qd), numpy arrays; see the module docstring.
+        ``jdq = False``: None in place of Jdot qd (two Pinocchio calls less)."""
         model, data = self.model, self.data
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
@@ -101,6 +102,8 @@ class PinArm:
         if not self._crba_full:          # Pinocchio < 3 fills the upper triangle only
             H = H * self._upper + (H * self._strict).T
         N = _nle(model, data, q, qd) + self.d * qd
+        if not jdq:
+            return (H, N) + self.fkj(q) + (None,)
         _fk(model, data, q, qd, self._zero)   # kinematics at (q, qd, 0): the frame's
         _jacobians(model, data)               # classical acceleration is Jdot qd
         return (H, N) + self._tip_terms()

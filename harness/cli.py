@@ -47,7 +47,7 @@ def cmd_sim(args) -> int:
     for name, fault in info.get("faults", {}).items():
         print(f"FAULT in {name}: {fault}")
     print(f"{info['ticks']} ticks in {info['wall_time_s']:.2f} s wall "
-          f"({info['realtime_factor']:.1f}x real time)")
+          f"({info['realtime_factor']:.1f}x real time; {info['cpu_time_s']:.2f} s CPU)")
     _print_metrics(m)
     return m["exit_status"]
 

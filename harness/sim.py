@@ -126,7 +126,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
     # the merged record.arrows is written in batches of run.flush_ticks as usual
     recs = [Recorder(out / f"record_{n.name}.arrows", n.columns(), max(sc.run.flush_ticks, 1000),
                      {"mode": "reference", "process": n.name, "run": sc.run.name}) for n in nodes]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     plan = [(n.tick, n.needed, rec.append, n.last) for n, rec in zip(nodes, recs)]
     offer = {link: r.offer for link, r in rx.items()}
     if quant:
@@ -152,7 +152,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
             rec.close()
         for b in can_buses:
             b.close()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if bar is not None:
         bar.update(n_ticks - bar.n)
         bar.close()
@@ -162,6 +162,7 @@ def run_reference(sc, out_dir: str | Path, progress: bool = True, ticks: int | N
         (out / f"record_{n.name}.arrows").unlink()
     info = {"mode": "reference", "ticks": n_ticks, "wall_time_s": wall,
             "sim_time_s": n_ticks * sc.run.period_s, "realtime_factor": n_ticks * sc.run.period_s / wall,
+            "cpu_time_s": cpu,             # process CPU time of the loop (less noisy than wall)
             "faults": {n.name: n.fault for n in nodes if n.fault}}
     (out / "run.json").write_text(json.dumps(info, indent=1))
     return info

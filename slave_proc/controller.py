@@ -169,7 +169,7 @@ class SlaveControllerN(SlaveController):
         dt = self.dt
         obs = st.obs
         q = np.asarray(q, dtype=float)
-        H, N, xs, J, _ = self.arm.dyn(q, obs.q2hat)
+        H, N, xs, J, _ = self.arm.dyn(q, obs.q2hat, jdq=False)
         lam_hat, f = force_estimate_n(J, H, obs.z[0])                      # (18)
         js = st.jhat @ J                                                   # (21)
         jp = js / float(js @ js)

@@ -261,7 +261,7 @@ class StubArm:
     n, dim = 3, 2
     A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
-    def dyn(self, q, qd):
+    def dyn(self, q, qd, jdq=True):
         q = np.asarray(q, float)
         return np.diag([2.0, 4.0, 8.0]), np.array([1.0, 2.0, 3.0]), self.A @ q, self.A, np.zeros(2)
 
