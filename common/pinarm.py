@@ -2,7 +2,7 @@
 
 The joint-space terms of (1)-(2) for any serial arm of n one-degree-of-freedom joints:
 
-    H(q)            joint-space inertia (CRBA, symmetrised)              [kg m^2]
+    H(q)            joint-space inertia (CRBA)                           [kg m^2]
     N(q, qd)        C(q, qd) qd + g(q) (RNEA with qdd = 0) + D qd         [N m]
     x(q)            position of the tip point in the world frame          [m]
     J(q)            d x / d q, 3 x n (LOCAL_WORLD_ALIGNED linear part)    [m/rad]

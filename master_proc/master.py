@@ -220,7 +220,8 @@ class IdealMasterN(IdealMaster):
 
         (Q K_vh + P) qd_m = Q (K_vh qd_d - K_ph e_m - K_ih int e_m) + Jhat_v^+ v_n
 
-    an n x n solve.  The human's q_d = IK(x_d) comes from ``common.ik.RedundantIK`` seeded
+    an n x n system, solved in closed form (``tangent_normal_velocity``).  The human's
+    q_d = IK(x_d) comes from ``common.ik.RedundantIK`` seeded
     with the last q_d (null-space pull towards the rest posture, ``human.null_space_gain``),
     qd_d = J(q_d)^+ xd_d."""
 

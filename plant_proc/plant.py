@@ -229,6 +229,9 @@ class ContactPlantN(ContactPlant):
         J_phi = n^T J,   phidd = J_phi qdd + n^T Jdot qd + xd^T Hess(phi) xd
         lambda = -(J_phi H^-1 J_phi^T)^-1 [J_phi H^-1 (tau - N) + n^T Jdot qd
                                            + xd^T Hess(phi) xd + 2 a phid + b^2 phi]
+
+    With a Pinocchio arm (``contact_accel``) a stage in contact is computeAllTerms and the
+    KKT solve of that system in C++ (the same qdd and lambda to rounding).
     """
 
     def __init__(self, arm, surface, dt: float, substeps: int = 2, alpha: float = 0.0,
