@@ -7,7 +7,7 @@ from pathlib import Path
 from common import config
 from common.record import merge_on_tick, read_table, to_arrays
 
-from . import figures, metrics, verdict
+from . import metrics, verdict
 
 
 def load_run(run_dir: str | Path):
@@ -82,6 +82,7 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
          "exit_status": m.pop("exit_status"), **m}
     (d / "metrics.json").write_text(json.dumps(m, indent=1))
     if figs and n_ticks:
+        from . import figures       # matplotlib: only when figures are drawn
         surf = sc.surface.build() if sc is not None else None
         figures.make_all(a, d / "figures", surf, title=f"({m['mode']}, {m['verdict']})",
                          events=m["events"])

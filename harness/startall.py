@@ -337,7 +337,8 @@ def write_run_summary(out: Path, mode: str, started=(), interrupted: bool = Fals
     rrds = [str(out / f"{p}.rrd") for p in NAMES if (out / f"{p}.rrd").exists()]
     if len(rrds) > 1:
         try:
-            subprocess.run([sys.executable, "-m", "rerun", "rrd", "merge", "-o", str(out / "recording.rrd")]
+            # rerun_cli: the same binary as `-m rerun`, without importing the SDK first
+            subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "merge", "-o", str(out / "recording.rrd")]
                            + rrds, check=True, timeout=120, capture_output=True)
         except (subprocess.SubprocessError, OSError) as e:
             print(f"start: could not merge the rerun files: {e}", file=sys.stderr)

@@ -143,7 +143,7 @@ def test_lockstep_10ms_delays_and_lossy_channel_reproducible_to_the_bit(tmp_path
              '\n[channel.slave_to_master]\nseed = 8\nloss = { kind = "bernoulli", p = 0.05 }\nduplicate_p = 0.02\n')
     scp = tmp_path / "chan.toml"
     scp.write_text(text)
-    ticks = 2500
+    ticks = 1500          # the seeded channel loses (asserted below) and duplicates well within it
     sim.run_reference(config.load(scp), tmp_path / "ref", progress=False, ticks=ticks)
     run_id = f"ch{os.getpid()}"
     out = tmp_path / "mp"

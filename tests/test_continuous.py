@@ -142,8 +142,12 @@ def test_solver_independent(cont):
     """A second, explicit integrator (DOP853) gives the same trajectory as LSODA.  Observed:
     positions 1e-9 m, Jhat 2e-9, lambda_hat / lambda_v 5e-7 N, lambda_s 1.5e-4 N (one
     dense-output sample at t = 37 ms; 1e-6 N after 1 s)."""
-    c2 = simulate_continuous(_scenario(), T_END, method="DOP853")
-    d = {k: float(np.abs(c2[k] - cont[k]).max()) for k in OUTPUT_COLUMNS}
+    # the explicit solver is this test's cost: over the transient and 0.5 s past T_CHECK
+    # (the largest difference, lambda_s at t = 37 ms, is inside), not all of T_END
+    c2 = simulate_continuous(_scenario(), T_CHECK + 0.5, method="DOP853")
+    K = len(c2["t_s"])
+    assert K == int(round((T_CHECK + 0.5) / 0.001)) and np.array_equal(c2["t_s"], cont["t_s"][:K])
+    d = {k: float(np.abs(c2[k] - cont[k][:K]).max()) for k in OUTPUT_COLUMNS}
     print(f"\nDOP853 vs LSODA max diffs: {d}; DOP853 info {c2['_info']}")
     for k in ("x_s_m_0", "x_s_m_1", "x_m_m_0", "x_m_m_1", "jhat_0", "jhat_1"):
         assert d[k] < 1e-8, (k, d[k])

@@ -32,8 +32,11 @@ from harness.sim import run_reference
 from harness.system import build
 from conftest import PAPER, ROOT
 
-TICKS = 1500          # shortened paper scenario for the bit-exact comparisons
-SHORT = 1000          # shorter still where six processes share two cores
+# shortened paper scenario for the bit-exact comparisons (every tick of every signal); one
+# length for all of them, so that one cached reference run of the paper serves the four
+# tests that compare with it (a lock-step tick of three processes costs ms on two cores)
+TICKS = 1000
+SHORT = TICKS         # where six processes share two cores
 RUN_TIMEOUT_S = 120   # generous: only there so that a broken run cannot hang the suite
 INPUTS = {"plant": ["joint_command"], "slave": ["joint_state", "master_command"],
           "master": ["slave_feedback"]}

@@ -325,7 +325,9 @@ def test_another_os_user_cannot_reach_a_default_run(other_user, cleanup, tmp_pat
         mine = own.session.declare_subscriber(f"teleop/{run_id}/**", zenoh.handlers.RingChannel(1 << 16))
         out = tmp_path / "run"
         env = {k: v for k, v in os.environ.items() if k != "XDG_RUNTIME_DIR"}
-        p = _start(procs, run_ids, run_id, out, 2000, env=env)
+        # 800 ticks: four streams a tick, well over the 1000 samples asserted below, and the
+        # foreign session tries its connections all the while the sockets exist
+        p = _start(procs, run_ids, run_id, out, 800, env=env)
         p.wait(180)                # (its verdict is not the point here: who could listen is)
         received = 0
         while mine.try_recv() is not None:

@@ -77,7 +77,7 @@ def _f(v, spec):
 @pytest.fixture(scope="module")
 def short_soak(tmp_path_factory):
     out = tmp_path_factory.mktemp("soak")
-    p = _soak(out, "--runs", "2", "--ticks", "500", "--load", "1", "--floor-s", "1")
+    p = _soak(out, "--runs", "2", "--ticks", "500", "--load", "1", "--floor-s", "0.5")
     try:
         stdout, _ = p.communicate(timeout=TIMEOUT_S)
     finally:
@@ -95,7 +95,7 @@ def test_soak_writes_md_json_png_with_one_row_per_run(short_soak):
     assert s["config"]["runs"] == 2 and s["config"]["load"] == 1 and s["config"]["ticks"] == 500
     md = (out / "soak.md").read_text()
     assert [r["run"] for r in _md_table(md, "Runs")] == ["run-01", "run-02"]
-    assert {"idle", "load"} <= set(s["floors"]) and s["floors"]["load"]["lateness"]["n"] == 1000
+    assert {"idle", "load"} <= set(s["floors"]) and s["floors"]["load"]["lateness"]["n"] == 500
     # one progress line per run, with its verdict
     lines = [ln for ln in stdout.splitlines() if ln.startswith("[")]
     assert [ln.split()[0] for ln in lines] == ["[1/2]", "[2/2]"] and all("verdict" in ln for ln in lines)

@@ -31,7 +31,7 @@ from conftest import ROOT, sigint_default
 
 WIRE = ROOT / "docs" / "wire.md"
 TELEOP = [sys.executable, "-m", "harness.cli"]
-TICKS = 1500
+TICKS = 600           # every message of the run is decoded and tapped: the wire, not the run's length
 
 # what docs/wire.md states about the header (asserted against the page below)
 HEADER_ROWS = [(0, 2, "H", "version"), (2, 1, "B", "type"), (3, 1, "B", "flags"),
