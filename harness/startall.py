@@ -67,15 +67,25 @@ class _Survivors:
     its grace ticks (its watchdogs take it to its safe state, recorded) and exits by
     itself.  Bounded: a process that stops ticking (its ``stopped`` control message, or
     its summary ``meta_<name>.json`` when the control stream is not heard) or exits gives the others ``wait_s`` again (it is a loss for its peers, and in
-    lock-step they wait for it until it has gone); once every one left has stopped ticking
-    they get ``SURVIVOR_WRAPUP_S`` to finish (rerun recording) and exit; then the rest are
-    stopped."""
+    lock-step they wait for it until it has gone); so does a survivor whose status shows a
+    later tick than before (it is still on its way to its safe state: in lock-step on a
+    loaded host a tick can take far longer than the period); once every one left has
+    stopped ticking they get ``SURVIVOR_WRAPUP_S`` to finish (rerun recording) and exit;
+    then the rest are stopped."""
 
     def __init__(self, out: Path, wait_s: float, launched_wall: float):
         self.out, self.wait_s, self.launched = out, wait_s, launched_wall
         self.until = None
         self.changes = 0
         self.stopped: set[str] = set()   # "stopped" control messages: loop over, wrap-up begun
+        self.ticks: dict[str, int] = {}  # the last tick each process reported
+        self.advances = 0                # reports of a later tick than the one before
+
+    def progress(self, name: str, tick: int) -> None:
+        if tick > self.ticks.get(name, -1):
+            if name in self.ticks:
+                self.advances += 1
+            self.ticks[name] = tick
 
     def _done_ticking(self, name) -> bool:
         if name in self.stopped:
@@ -88,7 +98,7 @@ class _Survivors:
     def expired(self, procs, failed) -> bool:
         now = time.monotonic()
         alive = [n for n, p in procs.items() if p.poll() is None]
-        changes = len(procs) - len(alive) + sum(self._done_ticking(n) for n in procs)
+        changes = len(procs) - len(alive) + sum(self._done_ticking(n) for n in procs) + self.advances
         if self.until is None:
             print(f"start: {failed[0]} failed (exit {failed[1]}); letting {', '.join(alive)} tick on to "
                   f"a safe state and exit (up to {self.wait_s:.1f} s)", flush=True)
@@ -251,6 +261,8 @@ def main(args) -> int:
                         print("all three processes ready; running", flush=True)
                     elif ev["kind"] == "status":
                         status[ev["from"]] = ev
+                        if isinstance(ev.get("tick"), int):
+                            survivors.progress(ev["from"], ev["tick"])
                     elif ev["kind"] == "stopped" and ev["from"] in procs:
                         survivors.stopped.add(ev["from"])
             now = time.monotonic()

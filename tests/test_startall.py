@@ -369,6 +369,30 @@ def test_survivors_that_stopped_ticking_get_the_wrapup_bound_not_the_grace_bound
     assert s.expired(procs, ("slave", -9))
 
 
+def test_survivors_that_still_advance_get_more_time(tmp_path, monkeypatch):
+    """Lock-step on a loaded host: a survivor still ticking towards its safe state (its
+    status shows a later tick) is given the wait again; one whose tick stands still, or
+    that repeats a tick, is stopped when the wait is over."""
+    from harness import startall
+    now = [1000.0]
+    monkeypatch.setattr(startall.time, "monotonic", lambda: now[0])
+    procs = {"master": _Proc(-9), "plant": _Proc(), "slave": _Proc()}
+    s = startall._Survivors(tmp_path, 2.0, time.time())
+    s.progress("plant", 800)
+    s.progress("slave", 800)
+    assert not s.expired(procs, ("master", -9))
+    for tick in (830, 860, 890):          # ~30 ticks per 1.5 s: slower than real time
+        now[0] += 1.5
+        s.progress("plant", tick)
+        assert not s.expired(procs, ("master", -9))
+    now[0] += 1.5
+    s.progress("plant", 890)              # the same tick again: no progress
+    s.progress("slave", 799)              # an older one: none either
+    assert not s.expired(procs, ("master", -9))      # 1.5 s into the 2 s wait
+    now[0] += 1.0
+    assert s.expired(procs, ("master", -9))
+
+
 def test_run_summary_survives_a_record_part_that_is_not_written_yet(tmp_path, capsys, monkeypatch):
     """A run stopped before a record writer wrote its stream header (SIGTERM at start-up):
     run.json is still written, no merged record is made, and the reason is printed - no
