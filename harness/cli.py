@@ -165,7 +165,8 @@ def main(argv=None) -> int:
     sd.add_argument("what", choices=["delay", "loss", "transparency"])
     from .study import add_arguments as study_args
     study_args(sd)
-    sd.set_defaults(fn=lambda a: __import__("harness.study", fromlist=["main"]).main(a))
+    sd.set_defaults(fn=lambda a: __import__(
+        "harness.transparency" if a.what == "transparency" else "harness.study", fromlist=["main"]).main(a))
     sw = sub.add_parser("sweep", help="scenario keys over values, one reference run per cell (resumable)",
                         description=__import__("harness.sweep", fromlist=["__doc__"]).__doc__,
                         formatter_class=argparse.RawDescriptionHelpFormatter)

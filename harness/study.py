@@ -580,12 +580,10 @@ def main(args) -> int:
     from common import config
     g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
     what = g("what", "delay")
-    if what not in ("delay", "loss", "transparency"):
-        print(f"teleop study: unknown study {what!r} (delay, loss or transparency)", file=sys.stderr)
+    if what not in ("delay", "loss"):          # transparency: harness.transparency.main
+        print(f"teleop study: unknown study {what!r} (delay or loss; transparency: "
+              "harness.transparency)", file=sys.stderr)
         return 2
-    if what == "transparency":
-        from .transparency import main as transparency
-        return transparency(args, g)
     scenario_path = str(g("scenario", DEFAULT_SCENARIO))
     sc = config.load(scenario_path)
     losses = None

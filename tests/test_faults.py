@@ -101,6 +101,9 @@ def test_killed_process(tmp_path, victim, mode):
             # own watchdog (the slave then freezes: also its safe state, not its hold); the
             # run says host_stall, and every survivor must still end in a safe state
             assert d["safe_states"][n]["safe"], (n, d)
+        elif col == "master_feedback_lost":
+            # 1: its feedback timed out; 2: the slave, in its own safe state, said so first
+            assert last[n] in (1.0, 2.0), (n, col, d)
         else:
             assert last[n] == 1.0, (n, col, d)
     assert row["safe_state_reached"], d

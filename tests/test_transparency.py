@@ -120,5 +120,5 @@ def test_bad_excitation_names_the_setting(argv, key, tmp_path):
     study.add_arguments(p)
     args = p.parse_args(["transparency", "--out", str(tmp_path / "o"), "--quiet"] + argv)
     with pytest.raises((ValueError, config.ScenarioError), match=key):
-        study.main(args)
+        transparency.main(args)
     assert not (tmp_path / "o").exists()
