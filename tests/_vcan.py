@@ -8,9 +8,11 @@ test run inside the guest: the guest boots once, on the first such test, and run
 (``pytest -rA`` with their node ids); each host test then passes or fails as its guest twin did.
 
 ``VCAN_GUEST=0`` in the environment: never use the guest (the tests are skipped).
-``VCAN_GUEST_FULL=1``: the guest runs the heavy tests too (:func:`socketcan_heavy`).
+``VCAN_GUEST_FULL=0``: the guest leaves out the heavy tests (:func:`socketcan_heavy`: the
+three-process run, ~2 min of the guest's emulated CPU since the runs can skip the rerun
+export; 13 min before).
 ``VCAN_GUEST_RUN_TIMEOUT``: seconds for the whole guest run, setup included (default 900;
-2400 with ``VCAN_GUEST_FULL=1``: the three-process run alone took 13 min there).
+1200 with the heavy tests: the whole guest run took 178 s here, 2026-12-17).
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from common import canio
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "vcan_guest.sh"
 INSIDE = os.environ.get("VCAN_GUEST") == "1"
-FULL = os.environ.get("VCAN_GUEST_FULL") == "1"
+FULL = os.environ.get("VCAN_GUEST_FULL", "1") != "0"
 CHANNEL = "vcan0"
 TESTS: list[str] = []            # node ids of the decorated tests, in definition order
 _OUTCOME = re.compile(r"^(PASSED|FAILED|ERROR|XFAIL|XPASS) (\S+::\S+)")
@@ -88,7 +90,7 @@ def guest_run() -> GuestRun:
 
 
 def _boot_and_run(why: str) -> GuestRun:
-    limit = float(os.environ.get("VCAN_GUEST_RUN_TIMEOUT", "2400" if FULL else "900"))
+    limit = float(os.environ.get("VCAN_GUEST_RUN_TIMEOUT", "1200" if FULL else "900"))
     # no plugin autoload inside: importing them costs tens of seconds on the emulated CPU
     cmd = ["bash", str(SCRIPT), "--timeout", str(int(limit) - 30), "--",
            "env", "PYTEST_DISABLE_PLUGIN_AUTOLOAD=1", sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider", *TESTS]
@@ -144,7 +146,7 @@ def socketcan(func, heavy: bool = False):
             pytest.fail(f"inside the vcan guest, but {CHANNEL} is unusable: {why}")
         if not in_guest:
             pytest.skip(f"SocketCAN: {CHANNEL} unusable here ({why}); this test takes minutes on the "
-                        f"vcan guest's emulated CPU: VCAN_GUEST_FULL=1 runs it there")
+                        f"vcan guest's emulated CPU and VCAN_GUEST_FULL=0 leaves it out")
         g = guest_run()
         if g.skip:
             pytest.skip(f"SocketCAN: {g.skip}")
@@ -158,5 +160,5 @@ def socketcan(func, heavy: bool = False):
 
 def socketcan_heavy(func):
     """A SocketCAN test too slow for the guest's emulated CPU in the ordinary suite: it runs
-    where vcan0 is usable, and in the guest only with ``VCAN_GUEST_FULL=1``."""
+    where vcan0 is usable, and in the guest unless ``VCAN_GUEST_FULL=0``."""
     return socketcan(func, heavy=True)
