@@ -506,11 +506,10 @@ def run_soak(cfg: SoakConfig, out: Path, say=print, children: bench.Children | N
         for i in range(cfg.runs):
             name = f"run-{i + 1:02d}"
             d = out / name
+            # no rerun recording unless kept: the wrap-up is seconds shorter (after the loop)
+            extra = tuple(cfg.extra) + (() if cfg.keep_rrd or "--no-rerun" in cfg.extra else ("--no-rerun",))
             info = bench.run_teleop_start(children, d, "realtime", cfg.ticks, cfg.scenario, quiet,
-                                          run_s, tuple(cfg.extra))
-            if not cfg.keep_rrd:
-                for f in d.glob("*.rrd"):
-                    f.unlink()
+                                          run_s, extra)
             row = summarize_run(d, info["rc"], floor_p99, name)
             row["timed_out"] = info["timed_out"]
             row["command_wall_s"] = info["command_wall_s"]

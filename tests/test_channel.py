@@ -148,7 +148,7 @@ def test_lockstep_10ms_delays_and_lossy_channel_reproducible_to_the_bit(tmp_path
     run_id = f"ch{os.getpid()}"
     out = tmp_path / "mp"
     procs = [subprocess.Popen([sys.executable, "-m", f"{n}_proc", "--scenario", str(scp), "--run-id", run_id,
-                               "--out", str(out), "--ticks", str(ticks), "--mode", "lockstep"],
+                               "--out", str(out), "--ticks", str(ticks), "--mode", "lockstep", "--no-rerun"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
              for n in ("plant", "slave", "master")]
     try:

@@ -65,7 +65,8 @@ class Procs:
         self.files += [err, so]
         cmd = [sys.executable, "-m", f"{name}_proc", "--scenario", str(scenario), "--run-id", run_id,
                "--out", str(out), "--mode", mode, "--ticks", str(ticks),
-               "--peer-timeout", str(peer_timeout), "--join-timeout", str(join_timeout)]
+               "--peer-timeout", str(peer_timeout), "--join-timeout", str(join_timeout),
+               "--no-rerun"]        # the recording is tests/test_viz.py's and test_arms.py's
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=so, stderr=err, stdin=subprocess.DEVNULL,
                              start_new_session=True)
         p.name, p.out = name, out

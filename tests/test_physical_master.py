@@ -327,7 +327,7 @@ def test_lockstep_physical_master_with_delays_equals_reference(tmp_path):
     with open(log, "wb") as f:
         p = subprocess.Popen([sys.executable, "-m", "harness.cli", "start", "--scenario", str(scen),
                               "--mode", "lockstep", "--ticks", str(ticks), "--out", str(run),
-                              "--run-id", f"tmpphys{uuid.uuid4().hex[:8]}", "--no-figures"],
+                              "--run-id", f"tmpphys{uuid.uuid4().hex[:8]}", "--no-figures", "--no-rerun"],
                              cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True)
         try:

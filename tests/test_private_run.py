@@ -218,7 +218,7 @@ def _start(procs, run_ids, run_id, out: Path, ticks: int, env=None) -> subproces
     run_ids.append(run_id)
     log = open(out.parent / f"start-{run_id}.log", "w")
     p = subprocess.Popen(TELEOP + ["start", "--mode", "lockstep", "--ticks", str(ticks), "--run-id", run_id,
-                                   "--out", str(out), "--no-figures"],
+                                   "--out", str(out), "--no-figures", "--no-rerun"],
                          stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
                          start_new_session=True, env=env)
     log.close()

@@ -272,7 +272,7 @@ def test_live_run_decoded_from_the_doc_and_by_teleop_tap(wire, procs, tmp_path):
     out = tmp_path / "run"
     pr = procs(run_id)
     start = pr.start("start", TELEOP + ["start", "--mode", "lockstep", "--ticks", str(TICKS), "--run-id", run_id,
-                                        "--out", str(out), "--no-figures", "--except", "plant"])
+                                        "--out", str(out), "--no-figures", "--no-rerun", "--except", "plant"])
     plant_cmd = _until(lambda: re.search(r"not starting plant;.*with:\n  (.+)\n", pr.text("start")),
                        60, "teleop start to print the plant's command").group(1)
     doc = json.loads(_until(lambda: (out / "endpoints.json").exists() and (out / "endpoints.json").read_text(),

@@ -141,7 +141,7 @@ def test_report_of_a_run_that_ended_before_its_first_row(tmp_path):
 def _start(tmp_path, tag, ticks, *extra):
     out = tmp_path / tag
     cmd = [sys.executable, "-m", "harness.cli", "start", "--ticks", str(ticks), "--out", str(out),
-           "--run-id", f"tmp{tag}{uuid.uuid4().hex[:8]}", "--no-figures", *extra]
+           "--run-id", f"tmp{tag}{uuid.uuid4().hex[:8]}", "--no-figures", "--no-rerun", *extra]
     log = open(tmp_path / f"{tag}.console", "w")
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     return p, out, log
