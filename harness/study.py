@@ -574,11 +574,17 @@ def _print_summary(study: dict) -> None:
               f"diverged: {s['first_diverged_ticks']})")
 
 
+def arg_getter(args):
+    """``g(name, default)``: ``args.name`` unless it is missing or None (a namespace with
+    only some of the arguments, as tests and other callers pass)."""
+    return lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d
+
+
 def main(args) -> int:
     """``teleop study delay``; ``args`` as from ``add_arguments`` (missing ones take their
     defaults).  Returns the exit status."""
     from common import config
-    g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
+    g = arg_getter(args)
     what = g("what", "delay")
     if what not in ("delay", "loss"):          # transparency: harness.transparency.main
         print(f"teleop study: unknown study {what!r} (delay or loss; transparency: "

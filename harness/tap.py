@@ -114,14 +114,10 @@ def _key_table(run_id: str, run_dir: Path | None = None):
     types = message_types()
     sj = Path(run_dir) / "scenario.json" if run_dir is not None else None
     if sj is not None and sj.exists():
-        import json
-
-        import msgspec
-
         from common import config
         try:
-            types = scenario_types(msgspec.convert(json.loads(sj.read_text()), type=config.Scenario))
-        except (ValueError, TypeError, OSError, msgspec.ValidationError, config.ScenarioError):
+            types = scenario_types(config.load(sj))
+        except config.ScenarioError:
             pass                      # the paper's sizes; a mismatch shows as size rejections
     return {key: Codec(types[mt.name], run_id) for key, mt, _delay in LINKS.values()}
 

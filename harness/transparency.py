@@ -236,7 +236,9 @@ def main(args) -> int:
     """``teleop study transparency``; ``args`` as from ``harness.study.add_arguments``
     (missing ones take their defaults)."""
     from common import config
-    g = lambda k, d=None: getattr(args, k, d) if getattr(args, k, None) is not None else d   # noqa: E731
+
+    from .study import arg_getter
+    g = arg_getter(args)
 
     from .study import parse_delays, parse_masters, parse_schemes
     scenario_path = str(g("scenario", DEFAULT_SCENARIO))
