@@ -161,12 +161,13 @@ def main(argv=None) -> int:
     nn.set_defaults(fn=dispatch)
     sd = sub.add_parser("study", help="studies (delay: sweep the master<->slave delay; loss: the loss "
                                       "on both master links at one delay; transparency: Z_t against "
-                                      "Z_e over frequency; reference runs)")
-    sd.add_argument("what", choices=["delay", "loss", "transparency"])
+                                      "Z_e over frequency; reference runs; boundary: the linearised "
+                                      "stability boundary of direct reflection, both forces, no runs)")
+    sd.add_argument("what", choices=["delay", "loss", "transparency", "boundary"])
     from .study import add_arguments as study_args
     study_args(sd)
-    sd.set_defaults(fn=lambda a: __import__(
-        "harness.transparency" if a.what == "transparency" else "harness.study", fromlist=["main"]).main(a))
+    studies = {"transparency": "harness.transparency", "boundary": "harness.stability"}
+    sd.set_defaults(fn=lambda a: __import__(studies.get(a.what, "harness.study"), fromlist=["main"]).main(a))
     sw = sub.add_parser("sweep", help="scenario keys over values, one reference run per cell (resumable)",
                         description=__import__("harness.sweep", fromlist=["__doc__"]).__doc__,
                         formatter_class=argparse.RawDescriptionHelpFormatter)
