@@ -29,6 +29,14 @@ def _window(text: str):
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def _pin(text: str) -> dict:
+    from .startall import parse_pin_layout
+    try:
+        return parse_pin_layout(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _scenario(path):
     from common import config
     return config.load(path)
@@ -89,6 +97,22 @@ def entry() -> int:
 
 
 def main(argv=None) -> int:
+    p = build_parser()
+    args, extra = p.parse_known_args(argv)
+    if extra and args.cmd == "tap" and not any(e.startswith("-") for e in extra):
+        args.keys += extra           # `teleop tap RUN --count 5 KEY`: keys after options
+    elif extra:
+        p.error(f"unrecognized arguments: {' '.join(extra)}")
+    from common.config import ScenarioError
+    try:
+        return args.fn(args)
+    except (ScenarioError, FileNotFoundError, ValueError) as e:
+        print(f"teleop {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``teleop`` parser with every subcommand (``main`` parses with it)."""
     from importlib.metadata import PackageNotFoundError, version
     try:
         ver = version("teleop-emulator")
@@ -145,8 +169,11 @@ def main(argv=None) -> int:
                          "virtual machine whose idle CPUs halt (docs/realtime.md)")
     st.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
                     help="one SCHED_FIFO priority for all three processes instead of the defaults")
-    st.add_argument("--pin", action="store_true",
-                    help="pin plant and slave to CPU 0 and the master to CPU 1; off by default")
+    st.add_argument("--pin", nargs="?", const="plant=0,slave=0,master=1", default=None, metavar="LAYOUT",
+                    type=_pin,
+                    help="pin each process (and its Zenoh threads) to a CPU; without LAYOUT plant and "
+                         "slave share CPU 0 and the master gets CPU 1; LAYOUT names each process, e.g. "
+                         "plant=0,slave=1,master=1; off by default (docs/realtime.md)")
     st.add_argument("--no-figures", action="store_true", help="metrics only, no PNG figures")
     st.add_argument("--no-rerun", action="store_true",
                     help="no rerun recording (<process>.rrd, recording.rrd) after the run: a faster wrap-up")
@@ -194,17 +221,7 @@ def main(argv=None) -> int:
     from .tap import add_arguments as tap_args
     tap_args(tp)
     tp.set_defaults(fn=lambda a: __import__("harness.tap", fromlist=["main"]).main(a))
-    args, extra = p.parse_known_args(argv)
-    if extra and args.cmd == "tap" and not any(e.startswith("-") for e in extra):
-        args.keys += extra           # `teleop tap RUN --count 5 KEY`: keys after options
-    elif extra:
-        p.error(f"unrecognized arguments: {' '.join(extra)}")
-    from common.config import ScenarioError
-    try:
-        return args.fn(args)
-    except (ScenarioError, FileNotFoundError, ValueError) as e:
-        print(f"teleop {args.cmd}: error: {e}", file=sys.stderr)
-        return 2
+    return p
 
 
 if __name__ == "__main__":

@@ -39,11 +39,34 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
     jio = getattr(args, "joint_io_resolved", "zenoh")
     if jio != "zenoh" and name in ("plant", "slave"):
         c += ["--joint-io", jio] + (["--can-channel", can_url] if can_url else [])
-    if getattr(args, "pin", False):
-        # plant and slave share CPU 0 (their round trip is on every tick's critical path;
-        # measured faster on one CPU), the master gets CPU 1
-        c += ["--cpu", "1" if name == "master" else "0"]
+    pin = getattr(args, "pin", None)
+    if pin:
+        c += ["--cpu", str(pin[name])]
     return c
+
+
+def parse_pin_layout(text: str) -> dict:
+    """``--pin`` LAYOUT: ``plant=0,slave=0,master=1`` -> {name: cpu}; every process named
+    once, each CPU one this process may use."""
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    out = {}
+    for item in text.split(","):
+        name, sep, cpu = item.strip().partition("=")
+        if not sep or name not in NAMES:
+            raise ValueError(f"{item.strip()!r} is not NAME=CPU with NAME one of {', '.join(NAMES)}")
+        if name in out:
+            raise ValueError(f"{name} named twice")
+        try:
+            n = int(cpu)
+        except ValueError:
+            raise ValueError(f"{name}={cpu!r}: the CPU must be an integer") from None
+        if allowed is not None and n not in allowed:
+            raise ValueError(f"{name}={n}: CPU {n} is not one of this process's CPUs {allowed}")
+        out[name] = n
+    missing = [n for n in NAMES if n not in out]
+    if missing:
+        raise ValueError(f"no CPU for {', '.join(missing)}")
+    return out
 
 
 def _stop(procs, sig=signal.SIGTERM, grace_s=5.0):
