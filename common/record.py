@@ -23,17 +23,30 @@ import pyarrow.ipc as ipc
 _warm = False
 
 
+def arrow_columns(mt: np.ndarray) -> list:
+    """The Arrow columns of one record batch from the transposed rows ``mt`` (a C-contiguous
+    float64 array, one record column per row, ``tick`` first): ``tick`` as int64, the rest
+    as zero-copy float64 views.  Built with ``Array.from_buffers``, not ``pa.array``: the
+    latter imports pandas on its first call to check for a Series (measured 0.49 s of CPU
+    and ~400 modules per process), which every record writer paid during the run."""
+    n = mt.shape[1]
+    tick = mt[0].astype(np.int64)
+    cols = [pa.Array.from_buffers(pa.int64(), n, [None, pa.py_buffer(tick)])]
+    for i in range(1, mt.shape[0]):
+        cols.append(pa.Array.from_buffers(pa.float64(), n, [None, pa.py_buffer(mt[i])]))
+    return cols
+
+
 def _warm_up():
-    """pyarrow initialises lazily: the first batch written in a process costs ~0.3 s,
-    which must not land inside a 1 kHz loop.  Pay it once, off-line, at construction."""
+    """pyarrow initialises parts of itself lazily: write one batch once, off-line, at
+    construction, so that the first batch of a run does not pay for it."""
     global _warm
     if _warm:
         return
     sch = pa.schema([pa.field("tick", pa.int64()), pa.field("v", pa.float64())])
     sink = pa.BufferOutputStream()
     with ipc.new_stream(sink, sch) as w:
-        w.write_batch(pa.record_batch([pa.array(np.zeros(2, dtype=np.int64)), pa.array(np.zeros(2))],
-                                      schema=sch))
+        w.write_batch(pa.record_batch(arrow_columns(np.zeros((2, 2))), schema=sch))
     _warm = True
 
 
@@ -83,8 +96,7 @@ class Recorder:
         m = np.frombuffer(self._buf, dtype="<f8", count=self._n * len(self.columns)).reshape(
             self._n, len(self.columns))
         mt = np.ascontiguousarray(m.T)          # one column per row: zero-copy into Arrow
-        arrays = [pa.array(mt[0].astype(np.int64))] + [pa.array(mt[i]) for i in range(1, mt.shape[0])]
-        self._w.write_batch(pa.record_batch(arrays, schema=self.schema))
+        self._w.write_batch(pa.record_batch(arrow_columns(mt), schema=self.schema))
         self._sink.flush()
         if self.on_flush is not None:
             self.on_flush({c: mt[i] for i, c in enumerate(self.columns)})

@@ -637,6 +637,8 @@ def _writer_main(fd: int, policy: str, nice: int) -> int:
         import numpy as np
         import pyarrow as pa
         import pyarrow.ipc as ipc
+
+        from .record import arrow_columns
         schema = _schema(pa, columns, spec["metadata"])
         sink = pa.OSFile(spec["path"], "wb")
         w = ipc.new_stream(sink, schema)
@@ -662,8 +664,7 @@ def _writer_main(fd: int, policy: str, nice: int) -> int:
             del v
             done += k
         mt = np.ascontiguousarray(m.T)
-        arrays = [pa.array(mt[0].astype(np.int64))] + [pa.array(mt[i]) for i in range(1, ncols)]
-        w.write_batch(pa.record_batch(arrays, schema=schema), custom_metadata=md)
+        w.write_batch(pa.record_batch(arrow_columns(mt), schema=schema), custom_metadata=md)
         sink.flush()
         if n > 0:
             ctr[_I_TAIL] = b                        # after the write: slots may be reused
