@@ -284,10 +284,14 @@ def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 3000
     return row
 
 
-def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
-    c = schema.Codec(schema.JOINT_STATE, run_id)
-    good = c.encode(k, 0, monotonic_ns(), (1.0, -1.0, 0.0))
-    other = schema.Codec(schema.JOINT_STATE, run_id + "-other").encode(k, 0, 0, (1.0, -1.0, 0.0))
+def _bad_messages(run_id: str, k: int, mt: schema.MessageType = schema.JOINT_STATE
+                  ) -> list[tuple[str, bytes]]:
+    """One message of every kind a receiver must reject, as joint states of type ``mt``
+    (the scenario's arm: ``schema.scenario_types``), with the reason it must give."""
+    vals = (1.0,) + (0.0,) * (len(mt.fields) - 1)
+    c = schema.Codec(mt, run_id)
+    good = c.encode(k, 0, monotonic_ns(), vals)
+    other = schema.Codec(mt, run_id + "-other").encode(k, 0, 0, vals)
     hdr = struct.calcsize(schema._HEADER)
     nan = bytearray(good)
     struct.pack_into("<d", nan, hdr, float("nan"))
@@ -301,8 +305,8 @@ def _bad_messages(run_id: str, k: int) -> list[tuple[str, bytes]]:
     struct.pack_into("<B", typ, 2, schema.JOINT_COMMAND.code)
     return [("size", good[:-3]), ("size", good + b"\0"), ("version", bytes(ver)), ("type", bytes(typ)),
             ("run_id", other), ("non_finite", bytes(nan)), ("non_finite", bytes(inf)),
-            ("range", bytes(big)), ("stale", c.encode(0, 0, 0, (1.0, -1.0, 0.0))),
-            ("future", c.encode(k + 100000, 0, 0, (1.0, -1.0, 0.0)))]
+            ("range", bytes(big)), ("stale", c.encode(0, 0, 0, vals)),
+            ("future", c.encode(k + 100000, 0, 0, vals))]
 
 
 def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
@@ -312,6 +316,7 @@ def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
     run_id = f"fb{os.getpid() % 10000}"
     out = workdir / "bad-input"
     out.mkdir(parents=True, exist_ok=True)
+    mt = schema.scenario_types(config.load(sc_path))["joint_state"]
     procs = _spawn(sc_path, run_id, out, "lockstep", ticks)
     sent = {}
     t_first = None
@@ -323,7 +328,7 @@ def bad_input_fault(sc_path, workdir: Path, ticks: int = 5000) -> dict:
             _wait_records(out / "record_slave.arrows", 60_000)
             t_first = monotonic_ns()
             for rnd in range(20):
-                for reason, raw in _bad_messages(run_id, 1000 + rnd * 50):
+                for reason, raw in _bad_messages(run_id, 1000 + rnd * 50, mt):
                     pub(raw)
                     sent[reason] = sent.get(reason, 0) + 1
                 time.sleep(0.02)

@@ -183,3 +183,26 @@ def test_a_slave_frozen_by_the_brake_is_in_its_safe_state(tmp_path):
     assert ok and states["slave"]["flags"]["slave_frozen"] == 1.0
     _write_record(tmp_path / "record_slave.arrows", cols, [(0.0,) * 4] * 10)
     assert not faults.survivors_safe(tmp_path, "master")[0]
+
+
+@pytest.mark.parametrize("scenario", ["paper.toml", "planar3.toml", "panda_plane.toml"])
+def test_bad_messages_are_each_kind_of_bad_for_the_scenario_arm(scenario):
+    """The injected joint states are sized to the scenario's arm, so each is rejected for its
+    own reason (a 3- or 7-joint arm used to get every one rejected for its size)."""
+    from common import schema
+    from conftest import ROOT
+    sc = config.load(ROOT / "scenarios" / scenario)
+    mt = schema.scenario_types(sc)["joint_state"]
+    codec = schema.Codec(mt, "r1")
+    msgs = faults._bad_messages("r1", 1000, mt)
+    assert {r for r, _ in msgs} == {"size", "version", "type", "run_id", "non_finite", "range",
+                                     "stale", "future"}
+    for reason, raw in msgs:
+        if reason in ("stale", "future"):          # well formed: the receiver's schedule rejects them
+            d = codec.decode(raw)
+            assert d.tick == (0 if reason == "stale" else 101000)
+            assert len(d.values) == len(mt.fields) == sc.n + 1
+        else:
+            with pytest.raises(schema.DecodeError) as e:
+                codec.decode(raw)
+            assert e.value.reason == reason, (reason, str(e.value))
