@@ -159,6 +159,23 @@ def main(node_class, argv=None) -> int:
                        **(sec.mesh_kwargs(name) if sec else {}))
         if not zenoh_fifo and not apply_rt():
             return 2
+        own = sched.get("sched_fifo")
+        if zenoh_fifo and isinstance(own, int) and not args.sched_fifo:
+            # Zenoh's threads inherited the tick thread's priority (docs/realtime.md: measured
+            # better than any lower one). TELEOP_ZENOH_PRIO (A/B measurements only) moves them
+            # once the session is open: "49" for every role, or "slave=49" (roles not named
+            # keep their own), and puts the tick thread back to its own priority
+            zp = own
+            env_zp = os.environ.get("TELEOP_ZENOH_PRIO", "")
+            if env_zp:
+                zp = int(dict(i.split("=") for i in env_zp.split(",")).get(name, own)
+                         if "=" in env_zp else env_zp)
+            if zp != own:
+                got = rtclock.set_sched_fifo(zp, all_threads=True)
+                back = rtclock.set_sched_fifo(own)
+                if not (isinstance(got, int) and back == own):
+                    log(f"WARNING {name}: Zenoh threads at SCHED_FIFO {zp}: {got}; tick thread: {back}")
+            sched["zenoh_threads_priority"] = zp
         node = node_class(sc)
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer,

@@ -228,6 +228,20 @@ _POLICY_NAMES = {
 }
 
 
+def thread_census() -> dict:
+    """{"<policy> <priority>": number of this process's threads} (never raises): what every
+    thread runs at, e.g. the tick thread and Zenoh's runtime threads."""
+    out: dict = {}
+    for tid in _task_ids():
+        try:
+            pol = os.sched_getscheduler(tid)
+            key = f"{_POLICY_NAMES.get(pol, str(pol))} {os.sched_getparam(tid).sched_priority}"
+        except Exception:
+            continue                      # a thread that ended meanwhile
+        out[key] = out.get(key, 0) + 1
+    return dict(sorted(out.items()))
+
+
 def describe_scheduling() -> dict:
     """The calling thread's real-time settings, for run metadata (never raises).
 

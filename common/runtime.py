@@ -39,7 +39,7 @@ from .channel import ChannelModel, LinkReceiver
 from .nodes import LINKS, NAMES, PEERS, Node
 from .ring import RingRecorder
 from .rtclock import (PeriodicTimer, describe_scheduling, drop_rt, monotonic_ns, read_steal_ns,
-                      sleep_until_ns)
+                      sleep_until_ns, thread_census)
 
 STATUS_EVERY_S = 0.5
 # real time: a wake-up this late is checked for a host stall (all three processes late over a
@@ -690,6 +690,7 @@ class ProcessRunner:
                 r.wait_ready()
         self._recorders = {"record": rec, "timing": trec}
         self._sched_desc = describe_scheduling()     # as ticking (the wrap-up drops it)
+        self._sched_desc["threads"] = thread_census()
         self._warm_up()
         # no garbage collection inside the loop: what set-up left is collected and frozen
         # (never scanned again) and the collector is off while ticking; it runs once after

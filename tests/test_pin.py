@@ -45,3 +45,26 @@ def test_each_process_gets_its_cpu_and_none_without_pin():
     bare = _start_args("--pin")                      # the default layout
     assert bare.pin == {"plant": 0, "slave": 0, "master": 1}
     assert "--cpu" not in _cmd("plant", _start_args(), "r", "out", 30, 60)
+
+
+def test_thread_census_counts_every_thread_at_its_policy():
+    """meta_<process>.json -> scheduling.threads: each thread's policy and priority."""
+    import threading
+    from common import rtclock
+    stop = threading.Event()
+    th = threading.Thread(target=stop.wait, daemon=True)
+    th.start()
+    try:
+        if rtclock.rt_permission()[0]:
+            # as the tick thread does: one thread at SCHED_FIFO, the others as they were
+            tid = th.native_id
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(7))
+            c = rtclock.thread_census()
+            assert c.get("SCHED_FIFO 7") == 1
+        c = rtclock.thread_census()
+        assert sum(c.values()) == len(os.listdir("/proc/self/task"))
+        me = f"{rtclock.describe_scheduling()['policy']} {os.sched_getparam(0).sched_priority}"
+        assert c.get(me, 0) >= 1
+    finally:
+        stop.set()
+        th.join()
