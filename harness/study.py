@@ -238,11 +238,12 @@ KEEP = ("pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n"
 
 
 LOCKSTEP_TIMEOUT_S = 1800.0    # one lock-step cell (three processes) at most
+MODES = ("reference", "lockstep", "realtime")
 
 
-def _run_lockstep(sc, d: Path) -> str | None:
-    """The three processes in lock-step on ``sc`` (``teleop start --mode lockstep``, its own
-    run id) into ``d``; None, or why the run did not complete (its verdict aside: a run that
+def _run_processes(sc, d: Path, mode: str = "lockstep") -> str | None:
+    """The three processes (``teleop start --mode lockstep|realtime``, their own run id) on
+    ``sc`` into ``d``; None, or why the run did not complete (its verdict aside: a run that
     ends ``degraded`` or in a safety stop has its metrics like any other)."""
     import subprocess
 
@@ -250,30 +251,54 @@ def _run_lockstep(sc, d: Path) -> str | None:
     d.mkdir(parents=True, exist_ok=True)
     scen = d.parent / "scenario_in.json"
     scen.write_text(json.dumps(config.to_dict(sc)))
-    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--scenario", str(scen),
+    cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", mode, "--scenario", str(scen),
            "--out", str(d), "--no-figures", "--no-rerun"]
     root = Path(__file__).resolve().parent.parent
+    # real time lasts the run's own duration; lock-step as long as the machine needs
+    bound = LOCKSTEP_TIMEOUT_S if mode == "lockstep" else 120.0 + 3.0 * sc.run.ticks * sc.run.period_s
     try:
         r = subprocess.run(cmd, cwd=str(root), capture_output=True, text=True, stdin=subprocess.DEVNULL,
-                           timeout=LOCKSTEP_TIMEOUT_S, start_new_session=True)
+                           timeout=bound, start_new_session=True)
     except subprocess.TimeoutExpired:
-        return f"the lock-step run did not end within {LOCKSTEP_TIMEOUT_S:g} s"
+        return f"the {mode} run did not end within {bound:g} s"
     if not (d / "metrics.json").exists():
         tail = (r.stderr or r.stdout).strip().splitlines()[-3:]
-        return f"teleop start --mode lockstep exited {r.returncode}: " + " | ".join(tail)
+        return f"teleop start --mode {mode} exited {r.returncode}: " + " | ".join(tail)
     return None
+
+
+def timing_quality(d: Path) -> dict:
+    """A real-time run's timing, from its ``meta_<process>.json``: the lowest fresh-input rate
+    over every link (and which), the most overruns and missed cycles of any process, the host
+    stalls (counted once, by the plant that decides them)."""
+    from .verdict import read_metas
+    lowest, link, overruns, missed, stalls = None, None, 0, 0, 0
+    for p, meta in read_metas(d).items():
+        t = meta.get("timing") or {}
+        overruns = max(overruns, int(t.get("overruns") or 0))
+        missed = max(missed, int(t.get("missed_cycles") or 0))
+        if p == "plant":
+            stalls = int(t.get("host_stalls") or 0)
+        for l, inp in (t.get("inputs") or {}).items():
+            r = inp.get("fresh_input_rate")
+            if r is not None and (lowest is None or r < lowest):
+                lowest, link = float(r), l
+    return {"lowest_fresh_input_rate": lowest, "lowest_fresh_link": link, "overruns_max": overruns,
+            "missed_cycles_max": missed, "host_stalls": stalls}
 
 
 def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False, mode: str = "reference") -> dict:
     """One run of the study (picklable arguments: runs in a worker process too): the
     in-process reference run, or with ``mode = "lockstep"`` the three processes in lock-step
-    (equal to it bit for bit; slower: it checks the multi-process path)."""
+    (equal to it bit for bit; slower: it checks the multi-process path), or with ``mode =
+    "realtime"`` the three processes at 1 kHz (the result adds the run's verdict and its
+    ``timing_quality``)."""
     import msgspec
 
     from common import config
     from . import report, sim
-    if mode not in ("reference", "lockstep"):
-        raise ValueError(f"mode {mode!r}: reference or lockstep")
+    if mode not in MODES:
+        raise ValueError(f"mode {mode!r}: one of {', '.join(MODES)}")
     sc = msgspec.convert(sc_dict, type=config.Scenario)
     d = Path(run_dir)
     if d.exists():
@@ -283,8 +308,8 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False, mode: str = 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)       # NaN/overflow in diverged runs
         try:
-            if mode == "lockstep":
-                error = _run_lockstep(sc, d)
+            if mode != "reference":
+                error = _run_processes(sc, d, mode)
             else:
                 sim.run_reference(sc, d, progress=False)
         except Exception as e:                                # divergence can raise anywhere
@@ -292,6 +317,9 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False, mode: str = 
         try:
             m = report.report(d, figs=False)
             metrics = {k: m.get(k) for k in KEEP}
+            metrics["verdict"] = m.get("verdict")
+            if mode == "realtime":
+                metrics.update(timing_quality(d))
             checks = _record_checks(d)
         except Exception as e:
             error = error or f"{type(e).__name__}: {e}"

@@ -18,7 +18,10 @@ Dask distributed cluster instead (the ``cluster`` extra; harness/cluster.py), wi
 cell directories, resuming and tables.  ``--mode lockstep`` runs every cell as the three
 processes in lock-step (``teleop start --mode lockstep``: equal to the reference run bit for
 bit, and much slower; it exercises the multi-process path), its scenario kept as
-``cells/<id>/scenario_in.json``.  The table is also written as ``sweep.parquet``, and
+``cells/<id>/scenario_in.json``; ``--mode realtime`` as the three processes at 1 kHz, one cell
+at a time (no ``--jobs`` or ``--cluster``: cells side by side would measure each other), and
+the table gains each run's verdict and timing (lowest fresh-input rate and its link, overruns,
+missed cycles, host stalls).  The table is also written as ``sweep.parquet``, and
 ``sweep.png`` plots the headline errors against the first swept key (one line per value of
 the others, the mean over seeds with their range, a cross for a cell that did not hold
 contact).
@@ -39,6 +42,9 @@ from . import cluster as _cluster
 
 COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
            "channel_energy_min_j")
+# --mode realtime adds the run's verdict and its timing (study.timing_quality)
+REALTIME_COLUMNS = ("verdict", "lowest_fresh_input_rate", "lowest_fresh_link", "overruns_max",
+                    "missed_cycles_max", "host_stalls")
 CHANNEL_LINKS = ("plant_to_slave", "slave_to_plant", "master_to_slave", "slave_to_master")
 
 
@@ -57,9 +63,10 @@ def add_arguments(p) -> None:
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="run the cells on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead "
                         "of local processes (--jobs is then unused)")
-    p.add_argument("--mode", choices=("reference", "lockstep"), default="reference",
-                   help="each cell: the in-process reference run (default) or the three processes "
-                        "in lock-step")
+    p.add_argument("--mode", choices=("reference", "lockstep", "realtime"), default="reference",
+                   help="each cell: the in-process reference run (default), the three processes "
+                        "in lock-step, or the three processes in real time (one cell at a time; "
+                        "adds the verdict and the timing columns)")
     p.add_argument("--no-figures", action="store_true", help="no sweep.png")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -153,6 +160,10 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
     from .study import run_many
     if ticks is not None:
         base = config.with_ticks(base, ticks)
+    if mode == "realtime" and (jobs > 1 or cluster):
+        # cells side by side would share the CPUs and measure each other, not the scheme
+        raise SweepError(f"--mode realtime runs one cell at a time on this machine: drop "
+                         f"{'--cluster' if cluster else f'--jobs {jobs}'}")
     cells = grid(base, sets, seeds)              # everything validated before any run
     client = _cluster.connect(cluster) if cluster else None     # a bad address: before any write
     out = Path(out)
@@ -203,13 +214,14 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
             f"{len(failures)} of {len(todo)} cells failed on the cluster {cluster} (tracebacks in "
             f"their cells/<id>/error.txt; a resumed sweep runs them again): "
             + "; ".join(failures[:10]) + more)
+    extra = REALTIME_COLUMNS if mode == "realtime" else ()
     rows = []
     for cid, c in zip(ids, cells):
         r = json.loads((out / "cells" / cid / "result.json").read_text())
         m = r["metrics"]
         row = {"cell": cid, **c["params"], "seed": c["seed"], "status": r["status"],
                "stable": r["status"] in ("ok", "degraded")}
-        row.update({k: m.get(k) for k in COLUMNS if k not in row})
+        row.update({k: m.get(k) for k in COLUMNS + extra if k not in row})
         rows.append(row)
     keys = list(dict.fromkeys(k for c in cells for k in c["params"]))
     res = {"sweep": {"sets": list(sets), "seeds": seeds, "ticks": base.run.ticks, "keys": keys,
@@ -217,7 +229,7 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
            "cells": len(cells), "ran": len(todo), "skipped": len(cells) - len(todo),
            "wall_time_s": time.perf_counter() - t0, "rows": rows}
     (out / "sweep.json").write_text(json.dumps(res, indent=1))
-    cols = ["cell"] + keys + ["seed"] + list(COLUMNS)
+    cols = ["cell"] + keys + ["seed"] + list(COLUMNS + extra)
     with open(out / "sweep.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()

@@ -88,6 +88,35 @@ def test_lockstep_cells_equal_the_reference_cells_and_the_outputs(tmp_path):
     assert not (tmp_path / "ref" / "sweep.png").exists()
 
 
+@pytest.mark.parametrize("kw, words", [({"jobs": 2}, "drop --jobs 2"),
+                                        ({"cluster": "tcp://127.0.0.1:1"}, "drop --cluster")])
+def test_realtime_cells_run_one_at_a_time(tmp_path, kw, words):
+    with pytest.raises(sweep.SweepError, match=f"--mode realtime runs one cell at a time.*{words}"):
+        sweep.sweep(BASE, ["scheme.kind=paper,direct"], tmp_path / "s", mode="realtime",
+                    progress=False, **kw)
+    assert not (tmp_path / "s").exists()                # refused before anything ran
+
+
+def test_a_realtime_cell_reports_its_verdict_and_timing(tmp_path):
+    """--mode realtime: three processes at 1 kHz per cell; the row carries the run's own
+    verdict (metrics.json) and the lowest fresh-input rate over every process's links
+    (meta_<process>.json), with the link it belongs to."""
+    res = sweep.sweep(BASE, ["scheme.kind=direct"], tmp_path / "rt", ticks=300, progress=False,
+                      mode="realtime", figures=False)
+    (row,) = res["rows"]
+    run = tmp_path / "rt" / "cells" / row["cell"] / "run"
+    metas = {p: json.loads((run / f"meta_{p}.json").read_text()) for p in ("plant", "slave", "master")}
+    assert {m["mode"] for m in metas.values()} == {"realtime"}
+    rates = {(l, i["fresh_input_rate"]) for m in metas.values() for l, i in m["timing"]["inputs"].items()}
+    assert {l for l, _ in rates} == {"joint_state", "joint_command", "scheme_command", "scheme_feedback"}
+    low = min(rates, key=lambda x: x[1])
+    assert (row["lowest_fresh_link"], row["lowest_fresh_input_rate"]) == low
+    assert row["overruns_max"] == max(m["timing"]["overruns"] for m in metas.values())
+    assert row["verdict"] == json.loads((run / "metrics.json").read_text())["verdict"]
+    header = (tmp_path / "rt" / "sweep.csv").read_text().splitlines()[0].split(",")
+    assert header[-6:] == list(sweep.REALTIME_COLUMNS)
+
+
 def test_a_json_scenario_loads_as_its_toml(tmp_path):
     """A run directory's scenario.json runs again as it was; a bad value names its key."""
     p = tmp_path / "s.json"
