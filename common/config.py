@@ -572,9 +572,16 @@ class Scenario(_S, kw_only=True):
             _need(len(self.master.arm.lengths_m or ()) == n, "master.arm.lengths_m",
                   f"master and slave arms need the same number of joints ({n})")
         if self.plant.engine == "mujoco":
-            kinds = ("circle", "plane") if dim == 2 else ("plane", "sphere", "cylinder")
-            _need(self.surface.kind in kinds and self.surface.side == "outside", "plant.engine",
-                  f"the MuJoCo plant models {', '.join(kinds)} in {dim}-D with side = \"outside\"")
+            sf = self.surface
+            _need(dim == 2 or sf.kind == "plane" or sf.side == "outside", "plant.engine",
+                  'the MuJoCo plant models a plane, a circle or an ellipse (either side) for a '
+                  'planar arm, and a 3-D plane, or a sphere or a cylinder with side = "outside"')
+            if sf.side == "outside" and sf.kind in ("circle", "ellipse", "sphere", "cylinder"):
+                a, b = (sf.semi_axes_m if sf.kind == "ellipse" else (sf.radius_m,) * 2)
+                rho = min(a * a / b, b * b / a)        # the smallest radius of curvature
+                _need(self.plant.tip_radius_m < rho, "plant.tip_radius_m",
+                      f"the MuJoCo surface is the {sf.kind} shrunk by the tip radius: it must be "
+                      f"less than the smallest radius of curvature ({rho:g} m)")
             _need(self.plant.contact_timeconst_s >= 2.0 * self.run.period_s, "plant.contact_timeconst_s",
                   f"MuJoCo needs at least two time steps ({2.0 * self.run.period_s:g} s)")
         surf = self.surface.build()

@@ -12,7 +12,12 @@ tip radius -- are the only geoms.  A planar arm (``mjcf``): one hinge about z pe
 sphere of radius ``tip_radius_m`` at the tip is the only geom that collides, with a static
 geom for the surface: the circle as a vertical cylinder of radius ``r - tip_radius`` (so the
 sphere's centre -- the tip point -- touches it at distance r from the centre, as the rigid
-surface), the 2-D plane as a MuJoCo plane shifted by the same radius.  The contact is
+surface), the 2-D plane as a MuJoCo plane shifted by the same radius.  Curves whose parallel
+curve at the tip radius is no MuJoCo primitive are built from facets within
+``FACET_ERROR_M`` of it (``offset_facets``): the ellipse with the tip outside as one convex
+mesh (``planar_surface_xml``), the circle and the ellipse with the tip inside as a wall of
+boxes (``wall_boxes``; a convex geom cannot hold the tip inside it), where the tip may touch
+several facets at once and the force is their resultant.  The contact is
 frictionless (condim 1), as the paper's surface, with ``solref = (contact_timeconst_s,
 contact_dampratio)`` and MuJoCo's default ``solimp``.
 
@@ -47,25 +52,96 @@ class MujocoState(NamedTuple):
     warm: tuple        # mjData.qacc_warmstart (the constraint solver's warm start)
 
 
+#: the largest distance [m] between a faceted surface (the ellipse, the inside walls) and the
+#: exact curve the tip sphere's surface must touch (docs/plants.md "Curves from facets")
+FACET_ERROR_M = 1e-7
+#: a wall box covers its neighbours' faces for penetrations up to this [m] (no box corner
+#: is reachable before), see ``wall_boxes``
+WALL_COVER_M = 1e-4
+WALL_THICKNESS_M = 0.01
+
+
+def offset_facets(surface, d: float, err: float = FACET_ERROR_M):
+    """Points and outward unit normals of the curve at signed distance ``d`` [m] along the
+    outward normal of a circle or an ellipse (its parallel curve), at ``n`` equal steps
+    dpsi of the normal's angle psi, and the curve's largest radius of curvature rho_max.
+    dpsi is the largest with rho_max dpsi^2 / 8 <= err: the chord between two points, and
+    the tangent lines at two points up to where they meet, stay within ``err`` of the curve.
+    The ellipse's point with outward normal (cos psi, sin psi) is
+    (a^2 cos psi, b^2 sin psi) / sqrt(a^2 cos^2 psi + b^2 sin^2 psi); its radius of
+    curvature there is a^2 b^2 / w^3, at most max(a^2/b, b^2/a)."""
+    if type(surface).__name__ == "Circle":
+        (cx, cy), a, b = (surface.h, surface.k), surface.r, surface.r
+    else:
+        (cx, cy), a, b = surface.c, surface.a, surface.b
+    rho_max = max(a * a / b, b * b / a) + d
+    n = 4 * math.ceil(2.0 * math.pi / math.sqrt(8.0 * err / rho_max) / 4.0)
+    psi = np.arange(n) * (2.0 * math.pi / n)
+    cs, sn = np.cos(psi), np.sin(psi)
+    w = np.sqrt(a * a * cs * cs + b * b * sn * sn)
+    pts = np.c_[cx + a * a * cs / w + d * cs, cy + b * b * sn / w + d * sn]
+    return pts, np.c_[cs, sn], rho_max
+
+
+def _f(v) -> str:
+    return repr(float(v))
+
+
+def planar_surface_xml(surface, r: float) -> tuple[str, str]:
+    """(asset, worldbody geoms) of the MJCF of a planar surface for a tip sphere of radius r."""
+    kind = type(surface).__name__
+    if kind == "Circle" and surface.s > 0:
+        return "", (f'<geom name="surface" type="cylinder" pos="{surface.h!r} {surface.k!r} 0" '
+                    f'size="{surface.r - r!r} 1" contype="1" conaffinity="1"/>')
+    if kind == "Plane":
+        nx, ny = surface.n
+        px, py = surface.p[0] - r * nx, surface.p[1] - r * ny
+        return "", (f'<geom name="surface" type="plane" pos="{px!r} {py!r} 0" zaxis="{nx!r} {ny!r} 0" '
+                    'size="0 0 1" contype="1" conaffinity="1"/>')
+    if kind == "Ellipse" and surface.s > 0:
+        # the polygon inscribed in the inner parallel curve at distance r, as the ridge of a
+        # convex double pyramid (apexes 1 m above and below the centre): one geom, so one
+        # contact (MuJoCo's convex collider); the tip's centre moves in the ridge's plane,
+        # where the nearest feature is a ridge edge or vertex
+        pts, _, _ = offset_facets(surface, -r)
+        c = np.array(surface.c)
+        v = np.vstack([np.c_[pts - c, np.zeros(len(pts))], [[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]])
+        return (f'<asset><mesh name="surface" vertex="{" ".join(_f(x) for x in v.ravel())}"/></asset>',
+                f'<geom name="surface" type="mesh" mesh="surface" pos="{_f(c[0])} {_f(c[1])} 0" '
+                'contype="1" conaffinity="1"/>')
+    if kind in ("Circle", "Ellipse"):
+        return "", "".join(
+            f'<geom name="surface{i}" type="box" pos="{_f(x)} {_f(y)} 0" euler="0 0 {_f(psi)}" '
+            f'size="{_f(t)} {_f(h)} 1" contype="1" conaffinity="1"/>'
+            for i, (x, y, psi, t, h) in enumerate(wall_boxes(surface, r)))
+    raise ValueError(f"plant.engine: the MuJoCo plant models a circle, an ellipse or a plane, not a {kind.lower()}")
+
+
+def wall_boxes(surface, r: float):
+    """The wall that holds a tip sphere of radius r inside a circle or an ellipse: one box
+    per facet, its inner face on the tangent line of the outer parallel curve (distance r)
+    at the facet's point, the box behind it.  Each tangent line is a supporting line of that
+    convex curve, so no box reaches into the inside.  A box is long enough (half-length
+    >= sqrt(2 rho_max WALL_COVER_M)) that where its face ends, its neighbours' faces lie
+    more than WALL_COVER_M in front of it: the sphere touches faces only, never a box's end
+    corner.  Rows (centre x, centre y, angle of the box's x axis (the outward normal),
+    half-thickness, half-length)."""
+    pts, nrm, rho = offset_facets(surface, r)
+    t = 0.5 * WALL_THICKNESS_M
+    h = max(rho * 2.0 * math.pi / len(pts), math.sqrt(2.0 * rho * WALL_COVER_M))
+    ctr = pts + t * nrm
+    return [(x, y, math.atan2(ny, nx), t, h) for (x, y), (nx, ny) in zip(ctr, nrm)]
+
+
 def mjcf(arm, surface, dt: float, timeconst: float, dampratio: float, tip_radius: float) -> str:
     """The MJCF text of a planar arm (``common.arm.PlanarArm``) and its surface."""
     g = arm.g0
     r = float(tip_radius)
+    asset, geoms = planar_surface_xml(surface, r)
     parts = [f'<mujoco model="teleop_plant"><compiler angle="radian"/>'
              f'<option timestep="{dt!r}" integrator="Euler" gravity="0 {-g!r} 0" cone="pyramidal"/>',
              f'<default><geom contype="0" conaffinity="0" condim="1" solref="{timeconst!r} {dampratio!r}"/></default>',
-             '<worldbody>']
-    kind = type(surface).__name__
-    if kind == "Circle":
-        parts.append(f'<geom name="surface" type="cylinder" pos="{surface.h!r} {surface.k!r} 0" '
-                     f'size="{surface.r - r!r} 1" contype="1" conaffinity="1"/>')
-    elif kind == "Plane":
-        nx, ny = surface.n
-        px, py = surface.p[0] - r * nx, surface.p[1] - r * ny
-        parts.append(f'<geom name="surface" type="plane" pos="{px!r} {py!r} 0" zaxis="{nx!r} {ny!r} 0" '
-                     'size="0 0 1" contype="1" conaffinity="1"/>')
-    else:
-        raise ValueError(f"plant.engine: the MuJoCo plant models a circle or a plane, not a {kind.lower()}")
+             asset, '<worldbody>', geoms]
     offset = 0.0
     for a in range(arm.n):
         I = arm.I[a]
@@ -157,7 +233,6 @@ class MujocoPlant(ContactPlant):
         self.model = model
         self.data = mujoco.MjData(self.model)
         self.q_lsb = 2.0 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
-        self._surface_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "surface")
         self._tip_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "tip")
         self._site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tip")
         self._f6 = np.zeros(6)
@@ -177,18 +252,25 @@ class MujocoPlant(ContactPlant):
         return MujocoState(tuple(q0), (0.0,) * self.n, abs(self.surf.phi(x)) < 1e-6, (0.0,) * self.n)
 
     def _tip_contact(self):
-        """(normal force [N], outward unit normal) of the tip-surface contact, or None."""
+        """(normal force [N], outward unit normal) of the surface on the tip, or None.  The
+        only geoms that collide are the tip and the surface's, so every contact of the tip is
+        one with the surface; a faceted wall may touch it at several: then the force is
+        |sum f_i n_i| along sum f_i n_i (the resultant of the contacts' normal forces)."""
         d = self.data
+        found = []
         for i in range(d.ncon):
             c = d.contact[i]
-            pair = (c.geom1, c.geom2)
-            if self._surface_id in pair and self._tip_id in pair:
+            if self._tip_id == c.geom1 or self._tip_id == c.geom2:
                 self._mj.mj_contactForce(self.model, d, i, self._f6)
                 nrm = np.array(c.frame[:self.dim])
                 if c.geom1 == self._tip_id:          # the frame's normal points geom1 -> geom2
                     nrm = -nrm
-                return float(self._f6[0]), nrm
-        return None
+                found.append((float(self._f6[0]), nrm))
+        if len(found) < 2:
+            return found[0] if found else None
+        res = sum(f * nrm for f, nrm in found)
+        lam = float(np.linalg.norm(res))
+        return (lam, res / lam) if lam > 0.0 else found[0]
 
     def step(self, st: MujocoState, tau):
         """Advance one tick with ``tau`` held; returns (state at k+1, truth at k)."""

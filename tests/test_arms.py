@@ -435,8 +435,8 @@ def test_mujoco_paper_scenario_keeps_contact(tmp_path):
 
 @pytest.mark.parametrize("edit,key", [
     (lambda d: d["plant"].update(contact_timeconst_s=0.001), "plant.contact_timeconst_s"),
-    (lambda d: d["surface"].update(kind="ellipse", semi_axes_m=[0.1, 0.1], radius_m=None), "plant.engine"),
-    (lambda d: d["surface"].update(side="inside"), "plant.engine"),
+    (lambda d: d["surface"].update(kind="ellipse", semi_axes_m=[0.1, 0.002], radius_m=None),
+     "plant.tip_radius_m"),                  # tests/test_mujoco_surfaces.py: the surfaces
     (lambda d: d["plant"].update(substeps=4), "substeps"),
     (lambda d: d["plant"].update(engine="builtin"), "contact_timeconst_s"),
 ])

@@ -1,0 +1,169 @@
+"""The MuJoCo plant's faceted surfaces (``plant_proc.mujoco_plant``, docs/plants.md "Curves
+from facets"): the ellipse with the tip outside (a convex polygonal double pyramid) and the
+circle and the ellipse with the tip inside (a wall of boxes), against the built-in rigid plant
+and the exact curves."""
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from common import config
+from conftest import SCENARIOS
+from plant_proc.mujoco_plant import FACET_ERROR_M, MujocoPlant, offset_facets
+from plant_proc.plant import ContactPlant
+
+TIP_R = 0.001
+
+
+def scenario(name: str, **surface) -> config.Scenario:
+    """A shipped scenario, its surface table updated with ``surface``."""
+    d = config.to_dict(config.load(SCENARIOS / f"{name}.toml"))
+    d["surface"].update(surface)
+    return msgspec.convert(d, type=config.Scenario)
+
+
+#: the three faceted cases, each a MuJoCo scenario of the paper arm on its surface
+CASES = {
+    "ellipse": lambda: scenario("ellipse_mujoco"),
+    "circle_inside": lambda: scenario("circle_inside_mujoco"),
+    "ellipse_inside": lambda: scenario("ellipse_mujoco", side="inside"),
+}
+
+
+def angle(u, v) -> float:
+    """The angle [rad] between two plane vectors (neither needs unit length)."""
+    return abs(math.atan2(u[0] * v[1] - u[1] * v[0], u[0] * v[0] + u[1] * v[1]))
+
+
+def facet_step(surf) -> float:
+    """dpsi: the angle between neighbouring facets' normals of the MuJoCo surface."""
+    return 2.0 * math.pi / len(offset_facets(surf, (-1.0 if surf.s > 0 else 1.0) * TIP_R)[0])
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_contact_normal_and_depth_are_the_curves(case):
+    """The tip's centre set at 64 points around the curve, ``delta`` = 5 um past it along the
+    true normal: MuJoCo's contact (the resultant of the facets the tip touches) has the
+    curve's normal within half the facet step dpsi (the worst a single facet can be off; dpsi
+    = 2.1 mrad for this ellipse, 2.8 mrad for the circle) plus 5e-5 rad (the mesh's vertices
+    are float32: ~7 nm over facets of ~0.3 mm), and the deepest penetration is delta within
+    the facet error (1e-7 m) and the float32 rounding (1e-8 m)."""
+    sc = CASES[case]()
+    p = MujocoPlant.from_scenario(sc)
+    surf, arm = p.surf, p.arm
+    cx, cy = (surf.h, surf.k) if hasattr(surf, "h") else surf.c
+    a, b = (surf.r, surf.r) if hasattr(surf, "r") else (surf.a, surf.b)
+    delta = 5e-6
+    worst_n, worst_d = 0.0, 0.0
+    for t in np.arange(64) * (2.0 * math.pi / 64) + 0.01:
+        on = np.array((cx + a * math.cos(t), cy + b * math.sin(t)))
+        g = np.array(surf.grad(on))
+        q = arm.ik(tuple(on - delta * g), -1)
+        p.data.qpos[:] = q
+        p.data.qvel[:] = 0.0
+        p._mj.mj_forward(p.model, p.data)
+        f, nrm = p._tip_contact()
+        assert f > 0.0
+        depth = max(-p.data.contact[i].dist for i in range(p.data.ncon))
+        worst_n = max(worst_n, angle(nrm, g))
+        worst_d = max(worst_d, abs(depth - delta))
+    dpsi = facet_step(surf)
+    assert worst_n <= 0.5 * dpsi + 5e-5, (worst_n, dpsi)
+    assert worst_d <= FACET_ERROR_M + 1e-8, worst_d
+
+
+def push_torque(arm, x0, n0, f=20.0, k_t=2000.0, d_t=60.0):
+    """The joint torque J(q)^T (-f n0 - (k_t s + d_t s') t0), s = (x - x0).t0: a push of f
+    newtons against the surface normal n0 at x0 and a damped spring along the tangent t0
+    that holds the tip near where it started (a frictionless push on a convex surface from
+    outside is an unstable rest; on the MuJoCo surface's facets the tip would slide to where
+    a facet's normal is the push's).  The rigid plant stays at x0, where the spring is zero;
+    MuJoCo's tip rests within f e / k_t ~ 15 um of x0 (e: its normal's error, below)."""
+    t0 = np.array((-n0[1], n0[0]))
+
+    def tau(q, qd):
+        J = np.array(arm.jacobian(q))
+        s = float(t0 @ (np.array(arm.fk(q)) - x0))
+        sd = float(t0 @ (J @ np.asarray(qd)))
+        return tuple(J.T @ (-f * n0 - (k_t * s + d_t * sd) * t0))
+    return tau
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_static_contact_force_equals_the_builtin_plants(case):
+    """A 20 N push along the true normal at the paper's start point for 0.3 s: the rigid
+    plant holds the tip with lambda = 20 N; MuJoCo's contact settles to the same force.  At
+    rest the contact's resultant balances the push and the tangential spring, so lambda
+    differs from 20 N by f (1 - cos e) + |spring| sin e, e the angle between MuJoCo's normal
+    and the true one (<= dpsi/2 ~ 1.4 mrad: 2e-5 N, and the spring's force is f e); the
+    tolerance is 1e-3 N, as for the plane in tests/test_arms.py."""
+    sc = CASES[case]()
+    m = MujocoPlant.from_scenario(sc)
+    b = ContactPlant(m.arm, m.surf, sc.run.period_s, 1)
+    q0 = m.arm.ik(tuple(sc.human.path.start_m), -1)
+    x0 = np.array(m.arm.fk(q0))
+    n0 = np.array(m.surf.grad(x0))
+    law = push_torque(m.arm, x0, n0)
+    sb, sm = b.initial(q0), m.initial(q0)
+    assert sb.contact and sm.contact
+    for _ in range(300):
+        sb, tb = b.step(sb, law(sb.q, sb.qd))
+        sm, tm = m.step(sm, law(sm.q, sm.qd))
+    assert tb[6] == pytest.approx(20.0, abs=1e-6)
+    assert tm[6] == pytest.approx(tb[6], abs=1e-3)
+    assert -1e-5 < tm[7] < 0.0                              # penetrates by micrometres
+    assert angle(tm[9:11], n0) <= 0.5 * facet_step(m.surf) + 5e-5
+    assert tm[8] == 1.0
+
+
+@pytest.mark.parametrize("name", ["ellipse_mujoco", "circle_inside_mujoco"])
+def test_reference_run_keeps_contact_and_tracks_the_builtin_plant(name, tmp_path):
+    """1500 ticks of the shipped scenario, in-process, on MuJoCo and (the same scenario with
+    the built-in engine) on the rigid plant: the tip stays on the surface from tick 1 (at
+    tick 0 it touches the facets, which lie within 0.1 um of the curve, without force) and
+    penetrates by micrometres; over t >= 1 s (the metrics' window) the force error
+    lambda_s - lambda_sd is the rigid plant's within 0.05 N rms and lambda_s stays within
+    0.3 N of the rigid plant's (seen: 0.009 N and 0.13 N for the ellipse, where the tip
+    crosses a facet's edge every 0.25 to 0.4 mm; 0.002 N and 0.04 N inside the circle)."""
+    from harness import metrics, sim
+    from harness.report import load_run
+    sc = config.load(SCENARIOS / f"{name}.toml")
+    d = config.to_dict(sc)
+    d["plant"] = {"engine": "builtin", "encoder_counts_per_rev": sc.plant.encoder_counts_per_rev}
+    runs, mets = {}, {}
+    for tag, s in (("mujoco", sc), ("builtin", msgspec.convert(d, type=config.Scenario))):
+        sim.run_reference(s, tmp_path / tag, progress=False, ticks=1500)
+        runs[tag] = load_run(tmp_path / tag)[0]
+        mets[tag] = metrics.compute(runs[tag], sc.run.period_s)
+    a, r = runs["mujoco"], runs["builtin"]
+    assert mets["mujoco"]["contact_lost_ticks"] == 0
+    assert a["contact"][1:].min() == 1.0     # tick 0: touching the facets, no force yet
+    assert np.abs(a["phi_m"]).max() < 5e-5   # seen: 24 um under the start-up's 67 N peak
+    assert mets["mujoco"]["force_err_rms_n"] == pytest.approx(mets["builtin"]["force_err_rms_n"], abs=0.05)
+    assert np.abs(a["lambda_s_n"] - r["lambda_s_n"])[1000:].max() < 0.3
+
+
+@pytest.mark.parametrize("surface", [
+    {"kind": "sphere", "center_m": [0.45, -0.1, 0.05], "radius_m": 0.3, "side": "inside"},
+    {"kind": "cylinder", "center_m": [0.45, -0.1, 0.2], "axis": [0.0, 1.0, 0.0], "radius_m": 0.15,
+     "side": "inside"}])
+def test_unsupported_3d_surfaces_name_the_engine(surface):
+    d = config.to_dict(config.load(SCENARIOS / "panda_mujoco.toml"))
+    d["surface"] = surface
+    with pytest.raises((msgspec.ValidationError, ValueError)) as e:
+        msgspec.convert(d, type=config.Scenario)
+    msg = str(e.value)
+    assert "plant.engine" in msg and "ellipse" in msg and "outside" in msg, msg
+
+
+def test_tip_larger_than_the_curvature_is_rejected():
+    """The ellipse outside is the inner parallel curve at the tip radius: it exists (and is
+    convex) only while the tip radius is below the smallest radius of curvature b^2/a."""
+    d = config.to_dict(config.load(SCENARIOS / "ellipse_mujoco.toml"))
+    d["plant"]["tip_radius_m"] = 0.06
+    with pytest.raises((msgspec.ValidationError, ValueError)) as e:
+        msgspec.convert(d, type=config.Scenario)
+    assert "tip_radius_m" in str(e.value) and "curvature" in str(e.value)
