@@ -7,7 +7,8 @@ without its visual and collision elements (MuJoCo computes nothing from meshes),
 frame is a body, joint limits off and joint damping ``friction_nms`` (the built-in plant
 has neither limits nor other friction), gravity along -z; the tip sphere at the tip frame
 (plus ``tip_offset_m``) and the surface -- a 3-D plane, a sphere or a cylinder, shrunk by the
-tip radius -- are the only geoms.  A planar arm (``mjcf``): one hinge about z per link, each body with the scenario's mass, centre of mass and central inertia
+tip radius, or for a cylinder with the tip inside the circle's wall of boxes (below) in a
+static body along the axis -- are the only geoms.  A planar arm (``mjcf``): one hinge about z per link, each body with the scenario's mass, centre of mass and central inertia
 (``izz = I_a``), joint damping ``d_a`` (the viscous friction D), gravity along -y; a small
 sphere of radius ``tip_radius_m`` at the tip is the only geom that collides, with a static
 geom for the surface: the circle as a vertical cylinder of radius ``r - tip_radius`` (so the
@@ -41,6 +42,8 @@ import xml.etree.ElementTree as ET
 from typing import NamedTuple
 
 import numpy as np
+
+from common.surface import Circle
 
 from .plant import ContactPlant, ContactPlantN
 
@@ -185,9 +188,11 @@ def urdf_model(cfg, surface, dt: float, timeconst: float, dampratio: float, tip_
     r = float(tip_radius)
     offset = list(cfg.tip_offset_m or (0.0, 0.0, 0.0))
 
-    def collider(parent, name, kind, size, pos, zaxis=None):
+    def collider(parent, name, kind, size, pos, zaxis=None, quat=None):
         g = parent.add_geom()
         g.name, g.type, g.size, g.pos = name, kind, size, pos
+        if quat is not None:
+            g.quat = quat
         if zaxis is not None:
             g.alt.type = mujoco.mjtOrientation.mjORIENTATION_ZAXIS
             g.alt.zaxis = zaxis
@@ -205,13 +210,25 @@ def urdf_model(cfg, surface, dt: float, timeconst: float, dampratio: float, tip_
                  list(surface.p - r * surface.n), list(surface.n))
     elif kind == "Sphere" and surface.s > 0:
         collider(spec.worldbody, "surface", G.mjGEOM_SPHERE, [surface.r - r, 0.0, 0.0], list(surface.c))
-    elif kind == "Cylinder" and surface.s > 0:
+    elif kind == "Cylinder":
         axis = np.linalg.eigh(np.eye(3) - surface.P)[1][:, -1]          # the unit axis a
-        collider(spec.worldbody, "surface", G.mjGEOM_CYLINDER, [surface.r - r, 10.0, 0.0],
-                 list(surface.c), list(axis))
+        if surface.s > 0:
+            collider(spec.worldbody, "surface", G.mjGEOM_CYLINDER, [surface.r - r, 10.0, 0.0],
+                     list(surface.c), list(axis))
+        else:
+            # the planar circle's wall (wall_boxes) in a static body whose z axis is the
+            # cylinder's: the boxes' bounding boxes, kept in that frame, stay tight
+            wall = spec.worldbody.add_body()
+            wall.name, wall.pos = "surface_wall", list(surface.c)
+            wall.alt.type = mujoco.mjtOrientation.mjORIENTATION_ZAXIS
+            wall.alt.zaxis = list(axis)
+            ring = Circle((0.0, 0.0), surface.r, side="inside")
+            for i, (x, y, psi, t, h) in enumerate(wall_boxes(ring, r)):
+                collider(wall, f"surface{i}", G.mjGEOM_BOX, [t, h, 10.0], [x, y, 0.0],
+                         quat=[math.cos(0.5 * psi), 0.0, 0.0, math.sin(0.5 * psi)])
     else:
-        raise ValueError(f"plant.engine: the MuJoCo plant models a 3-D plane, or a sphere or a "
-                         f"cylinder with the tip outside, not this {kind.lower()}")
+        raise ValueError(f"plant.engine: the MuJoCo plant models a 3-D plane, a sphere with the "
+                         f"tip outside or a cylinder, not this {kind.lower()}")
     return spec.compile()
 
 

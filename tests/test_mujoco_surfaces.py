@@ -43,6 +43,19 @@ def facet_step(surf) -> float:
     return 2.0 * math.pi / len(offset_facets(surf, (-1.0 if surf.s > 0 else 1.0) * TIP_R)[0])
 
 
+def contact_at(p, q):
+    """(resultant normal, deepest penetration) of the tip's contacts with the arm at rest at q
+    under no torque and no gravity, so that the soft contacts' forces come from their
+    penetrations only (the wall's push at rest)."""
+    p.model.opt.gravity[:] = 0.0
+    p.data.qpos[:] = q
+    p.data.qvel[:] = 0.0
+    p._mj.mj_forward(p.model, p.data)
+    f, nrm = p._tip_contact()
+    assert f > 0.0
+    return nrm, max(-p.data.contact[i].dist for i in range(p.data.ncon))
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_contact_normal_and_depth_are_the_curves(case):
     """The tip's centre set at 64 points around the curve, ``delta`` = 5 um past it along the
@@ -61,18 +74,38 @@ def test_contact_normal_and_depth_are_the_curves(case):
     for t in np.arange(64) * (2.0 * math.pi / 64) + 0.01:
         on = np.array((cx + a * math.cos(t), cy + b * math.sin(t)))
         g = np.array(surf.grad(on))
-        q = arm.ik(tuple(on - delta * g), -1)
-        p.data.qpos[:] = q
-        p.data.qvel[:] = 0.0
-        p._mj.mj_forward(p.model, p.data)
-        f, nrm = p._tip_contact()
-        assert f > 0.0
-        depth = max(-p.data.contact[i].dist for i in range(p.data.ncon))
+        nrm, depth = contact_at(p, arm.ik(tuple(on - delta * g), -1))
         worst_n = max(worst_n, angle(nrm, g))
         worst_d = max(worst_d, abs(depth - delta))
     dpsi = facet_step(surf)
     assert worst_n <= 0.5 * dpsi + 5e-5, (worst_n, dpsi)
     assert worst_d <= FACET_ERROR_M + 1e-8, worst_d
+
+
+def test_cylinder_inside_contact_normal_and_depth():
+    """The Panda at its rest pose inside a cylinder (radius 0.15 m, axis (1, 2, 0)) placed at
+    8 angles around the tip so that the tip's centre is 5 um beyond the wall: the ring of
+    boxes in the cylinder's frame pushes along the true normal (towards the axis) within
+    dpsi/2 (1.15 mrad; seen 0.43) and the deepest penetration is 5 um within the facet error."""
+    from common.surface import make_surface
+    from plant_proc.mujoco_plant import urdf_model
+    sc = config.load(SCENARIOS / "panda_mujoco.toml")
+    arm, q = sc.arm.build(), np.array(sc.arm.rest())
+    x = np.array(arm.dyn(q, np.zeros(len(q)))[2])
+    a = np.array((1.0, 2.0, 0.0)) / math.sqrt(5.0)
+    e1, e2 = np.array((0.0, 0.0, 1.0)), np.cross(a, (0.0, 0.0, 1.0))
+    R, delta, args = 0.15, 5e-6, (sc.run.period_s, 0.002, 1.0, TIP_R)
+    dpsi = facet_step(make_surface("circle", center_m=(0.0, 0.0), radius_m=R, side="inside"))
+    for th in np.arange(8) * (2.0 * math.pi / 8) + 0.01:
+        out = math.cos(th) * e1 + math.sin(th) * e2            # from the axis to the tip
+        surf = make_surface("cylinder", center_m=tuple(x - (R + delta) * out), axis=tuple(a),
+                            radius_m=R, side="inside")
+        p = MujocoPlant(arm, surf, *args, 0, urdf_model(sc.arm, surf, *args))
+        nrm, depth = contact_at(p, q)
+        np.testing.assert_allclose(p.data.site_xpos[p._site], x, atol=1e-12)
+        cos = float(nrm @ -out) / float(np.linalg.norm(nrm))
+        assert math.acos(min(1.0, cos)) <= 0.5 * dpsi + 5e-5
+        assert abs(depth - delta) <= FACET_ERROR_M + 1e-8
 
 
 def push_torque(arm, x0, n0, f=20.0, k_t=2000.0, d_t=60.0):
@@ -119,15 +152,17 @@ def test_static_contact_force_equals_the_builtin_plants(case):
     assert tm[8] == 1.0
 
 
-@pytest.mark.parametrize("name", ["ellipse_mujoco", "circle_inside_mujoco"])
-def test_reference_run_keeps_contact_and_tracks_the_builtin_plant(name, tmp_path):
-    """1500 ticks of the shipped scenario, in-process, on MuJoCo and (the same scenario with
-    the built-in engine) on the rigid plant: the tip stays on the surface from tick 1 (at
+@pytest.mark.parametrize("name,ticks", [("ellipse_mujoco", 1500), ("circle_inside_mujoco", 1500),
+                                        ("panda_trough_mujoco", 1100)])
+def test_reference_run_keeps_contact_and_tracks_the_builtin_plant(name, ticks, tmp_path):
+    """1500 ticks (the Panda: 1100) of the shipped scenario, in-process, on MuJoCo and (the
+    same scenario with the built-in engine) on the rigid plant: the tip stays on the surface from tick 1 (at
     tick 0 it touches the facets, which lie within 0.1 um of the curve, without force) and
     penetrates by micrometres; over t >= 1 s (the metrics' window) the force error
     lambda_s - lambda_sd is the rigid plant's within 0.05 N rms and lambda_s stays within
     0.3 N of the rigid plant's (seen: 0.009 N and 0.13 N for the ellipse, where the tip
-    crosses a facet's edge every 0.25 to 0.4 mm; 0.002 N and 0.04 N inside the circle)."""
+    crosses a facet's edge every 0.25 to 0.4 mm; 0.002 N and 0.04 N inside the circle;
+    0.0005 N and 0.0006 N in the Panda's trough)."""
     from harness import metrics, sim
     from harness.report import load_run
     sc = config.load(SCENARIOS / f"{name}.toml")
@@ -135,7 +170,7 @@ def test_reference_run_keeps_contact_and_tracks_the_builtin_plant(name, tmp_path
     d["plant"] = {"engine": "builtin", "encoder_counts_per_rev": sc.plant.encoder_counts_per_rev}
     runs, mets = {}, {}
     for tag, s in (("mujoco", sc), ("builtin", msgspec.convert(d, type=config.Scenario))):
-        sim.run_reference(s, tmp_path / tag, progress=False, ticks=1500)
+        sim.run_reference(s, tmp_path / tag, progress=False, ticks=ticks)
         runs[tag] = load_run(tmp_path / tag)[0]
         mets[tag] = metrics.compute(runs[tag], sc.run.period_s)
     a, r = runs["mujoco"], runs["builtin"]
@@ -146,13 +181,9 @@ def test_reference_run_keeps_contact_and_tracks_the_builtin_plant(name, tmp_path
     assert np.abs(a["lambda_s_n"] - r["lambda_s_n"])[1000:].max() < 0.3
 
 
-@pytest.mark.parametrize("surface", [
-    {"kind": "sphere", "center_m": [0.45, -0.1, 0.05], "radius_m": 0.3, "side": "inside"},
-    {"kind": "cylinder", "center_m": [0.45, -0.1, 0.2], "axis": [0.0, 1.0, 0.0], "radius_m": 0.15,
-     "side": "inside"}])
-def test_unsupported_3d_surfaces_name_the_engine(surface):
+def test_the_sphere_inside_is_rejected_naming_the_engine():
     d = config.to_dict(config.load(SCENARIOS / "panda_mujoco.toml"))
-    d["surface"] = surface
+    d["surface"] = {"kind": "sphere", "center_m": [0.45, -0.1, 0.05], "radius_m": 0.3, "side": "inside"}
     with pytest.raises((msgspec.ValidationError, ValueError)) as e:
         msgspec.convert(d, type=config.Scenario)
     msg = str(e.value)
