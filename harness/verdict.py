@@ -76,8 +76,25 @@ AGE_COLUMNS = ("age_joint_command_ticks", "age_joint_state_ticks", "age_master_c
                "age_slave_feedback_ticks")
 
 
-def record_events(a: dict, period_s: float) -> list[dict]:
-    """Rising and falling edges of the safety flags in one record (``{column: array}``)."""
+# the record's age columns carry the paper's link names; a run of another scheme
+# ([scheme] kind) has its own links for them (common.nodes.LINKS)
+SCHEME_LINK_NAMES = {"master_command": "scheme_command", "slave_feedback": "scheme_feedback"}
+
+
+def scheme_links(d: Path) -> dict:
+    """{paper link name: this run's link name} from the run's scenario.json (empty for the
+    paper scheme, or when the file is missing or unreadable)."""
+    try:
+        kind = json.loads((Path(d) / "scenario.json").read_text())["scheme"]["kind"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return dict(SCHEME_LINK_NAMES) if kind != "paper" else {}
+
+
+def record_events(a: dict, period_s: float, links: dict | None = None) -> list[dict]:
+    """Rising and falling edges of the safety flags in one record (``{column: array}``);
+    ``links`` renames the input ages' keys (``scheme_links``)."""
+    links = links or {}
     out = []
     if "tick" not in a or not len(a["tick"]):
         return out
@@ -92,6 +109,7 @@ def record_events(a: dict, period_s: float) -> list[dict]:
             k = int(ticks[i])
             ages = {c[4:-6]: float(a[c][i]) for c in AGE_COLUMNS if c in a}
             age = ages.get(age_col[4:-6]) if age_col else None
+            ages = {links.get(l, l): v for l, v in ages.items()}
             why = FLAG_VALUE_CAUSES.get(col, {}).get(int(round(float(a[col][i])))) if rising else None
             ev = {"tick": k, "t_s": k * period_s, "process": proc,
                   "kind": kind if rising else f"{kind}_end",
@@ -118,12 +136,13 @@ def _process_records(d: Path) -> dict[str, dict]:
 def collect_events(d: Path, merged: dict, period_s: float, metas: dict) -> list[dict]:
     """Every event of a run directory, sorted by tick."""
     recs = _process_records(d)
+    links = scheme_links(d)
     events = []
     if recs:
         for p, a in recs.items():
-            events += [e for e in record_events(a, period_s) if e["process"] == p]
+            events += [e for e in record_events(a, period_s, links) if e["process"] == p]
     else:
-        events += record_events(merged, period_s)
+        events += record_events(merged, period_s, links)
     for p, m in metas.items():
         for e in m.get("events") or []:
             events.append({"process": p, **e})

@@ -43,6 +43,21 @@ def test_record_events_rising_and_falling_edges_with_ages():
     assert [(e["tick"], e["kind"]) for e in verdict.record_events(b, 0.001)] == [(5, "hold")]
 
 
+@pytest.mark.parametrize("kind, want", [("paper", "slave_feedback"), ("tdpa", "scheme_feedback")])
+def test_event_ages_carry_the_run_schemes_link_names(tmp_path, kind, want):
+    """A scheme run's links are scheme_command/scheme_feedback: its events' input ages say so
+    (the record's age columns keep the paper's names); the cause still finds the age."""
+    (tmp_path / "scenario.json").write_text(json.dumps({"scheme": {"kind": kind}}))
+    n = 6
+    a = {"tick": np.arange(n), "master_feedback_lost": np.zeros(n), "age_slave_feedback_ticks": np.zeros(n)}
+    a["master_feedback_lost"][3:] = 1.0
+    a["age_slave_feedback_ticks"][3] = 50.0
+    (ev,) = verdict.record_events(a, 0.001, verdict.scheme_links(tmp_path))
+    assert ev["input_age_ticks"] == {want: 50.0}
+    assert ev["cause"].startswith("no slave feedback for 50 ticks")
+    assert verdict.scheme_links(tmp_path / "missing") == {}
+
+
 def _meta(err=None, fresh=1.0, overruns=0, missed=0, ticks=10_000):
     return {"error": err, "ticks": ticks,
             "timing": {"overruns": overruns, "missed_cycles": missed,
