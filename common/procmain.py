@@ -168,8 +168,13 @@ def main(node_class, argv=None) -> int:
             zp = own
             env_zp = os.environ.get("TELEOP_ZENOH_PRIO", "")
             if env_zp:
-                zp = int(dict(i.split("=") for i in env_zp.split(",")).get(name, own)
-                         if "=" in env_zp else env_zp)
+                try:
+                    zp = int(dict(i.split("=") for i in env_zp.split(",")).get(name, own)
+                             if "=" in env_zp else env_zp)
+                except ValueError:
+                    log(f"{name}: error: TELEOP_ZENOH_PRIO={env_zp!r}: expected a priority (49) "
+                        f"or NAME=PRIO,... (slave=49)")
+                    return 2
             if zp != own:
                 got = rtclock.set_sched_fifo(zp, all_threads=True)
                 back = rtclock.set_sched_fifo(own)
