@@ -247,6 +247,29 @@ class _Watchdog(threading.Thread):
                 self._wake()
 
 
+class _Peers:
+    """Real time's stand-in for ``_Watchdog``: no thread.  Nothing blocks in a real-time tick,
+    so there is no wait to wake or to time out; the peers that are gone (liveliness tokens,
+    updated by Zenoh's callback) are read where the loop needs them.  The watchdog thread
+    woke every 5 ms at the process's real-time priority, 600 wake-ups a second on the
+    emulator's two CPUs for nothing."""
+
+    reason = ""
+
+    def __init__(self, runner):
+        self.r = runner
+        self.needed = frozenset(runner.peers_needed)
+        self.stop = threading.Event()
+
+    @property
+    def dead(self) -> frozenset:
+        d = self.r._dead
+        return frozenset(d & self.needed) if d else frozenset()
+
+    def start(self):
+        pass
+
+
 def grace_ticks(sc) -> int:
     """Ticks a process keeps ticking on its last inputs after a fault or a lost peer: 5
     more than its longest watchdog, so that its watchdogs bring it to its safe state."""
@@ -711,7 +734,7 @@ class ProcessRunner:
         self._epoch = epoch
         realtime = self.mode == "realtime"
         seq = 0
-        watch = _Watchdog(self, self.peer_timeout_s if not realtime else 0.0)
+        watch = _Peers(self) if realtime else _Watchdog(self, self.peer_timeout_s)
         watch.start()
         degraded = _DegradedMode(self, grace_ticks(self.sc))
         timer = PeriodicTimer(self.period_ns, epoch + int(self.phase * self.period_ns))
