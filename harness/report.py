@@ -75,7 +75,7 @@ def report(run_dir: str | Path, figs: bool = True) -> dict:
         events=m["events"], metas=metas, mode=m["mode"], partial=m["partial"],
         partial_reason=m.get("partial_reason", ""), faults=info.get("faults"),
         interrupted=bool(info.get("interrupted")),
-        expected_processes=info.get("started", ()) if multi else ())
+        expected_processes=info.get("started", ()) if multi else (), period_s=period)
     m["exit_status"] = verdict.EXIT[m["verdict"]]
     # verdict first in the file: it qualifies every number after it
     m = {"verdict": m.pop("verdict"), "verdict_reasons": m.pop("verdict_reasons"),

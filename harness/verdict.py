@@ -29,7 +29,10 @@ verdict        exit meaning
                     anti-windup freeze acted
 ``degraded``      5 real time below the thresholds: an input link's fresh-input rate
                     < ``FRESH_MIN`` or more than ``OVERRUNS_PER_10K`` overruns or
-                    missed cycles per 10 000 ticks in a process
+                    missed cycles per 10 000 ticks in a process, or a process
+                    overloaded (median tick, inputs and compute, above
+                    ``OVERLOAD_FRACTION`` of the period: listed first under any
+                    verdict, since it may explain the rest)
 ============== ==== ==============================================================
 
 (2 stays the status of a bad scenario or command line.)  A host stall under the ``pause``
@@ -48,6 +51,9 @@ from common.nodes import NAMES
 FRESH_MIN = 0.99
 AFTER_STALL_S = 0.12     # a transient watchdog this soon after a host stall is the stall's
 OVERRUNS_PER_10K = 10
+OVERLOAD_FRACTION = 0.5  # real time: a process whose median tick (inputs + compute) takes more
+                         # than this share of the period cannot keep up: each leg of the
+                         # schedule has half a period (the paper's processes: 0.15-0.31)
 
 EXIT = {"ok": 0, "interrupted": 130, "fault": 3, "host_stall": 6, "safety_stop": 4, "degraded": 5}
 ORDER = ("interrupted", "host_stall", "fault", "safety_stop", "degraded", "ok")
@@ -151,7 +157,8 @@ def collect_events(d: Path, merged: dict, period_s: float, metas: dict) -> list[
 
 
 def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial_reason: str = "",
-           faults: dict | None = None, interrupted: bool = False, expected_processes=()) -> tuple[str, list[str]]:
+           faults: dict | None = None, interrupted: bool = False, expected_processes=(),
+           period_s: float = 0.001) -> tuple[str, list[str]]:
     """-> (verdict, reasons).  ``metas``: the processes' summaries (empty for the reference
     run); ``faults``: the reference run's faults by process."""
     reasons: dict[str, list[str]] = {v: [] for v in ORDER}
@@ -208,14 +215,29 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
                 r = inp.get("fresh_input_rate")
                 if r is not None and r < FRESH_MIN:
                     reasons["degraded"].append(f"{p}: fresh-input rate of {link} {r:.4f} < {FRESH_MIN}")
+            comp = (t.get("compute_us") or {}).get("p50")
+            if comp is not None:
+                comp += (t.get("input_wait_us") or {}).get("p50") or 0.0
+            if comp is not None and comp > OVERLOAD_FRACTION * period_s * 1e6:
+                # a stall of the host and a process that cannot keep up look alike from the
+                # outside (every process late at once): the median work of a tick (inputs,
+                # node, outputs, records) tells them apart
+                reasons["degraded"].append(
+                    f"{p}: overloaded: its median tick takes {comp:.0f} us, over "
+                    f"{OVERLOAD_FRACTION:g} of the {period_s * 1e6:.0f} us period - this machine "
+                    f"cannot run this scenario in real time; late wake-ups and host stalls in "
+                    f"this run may be its own")
             for key in ("overruns", "missed_cycles"):
                 c = t.get(key)
                 if c is not None and c * 10_000 / n > OVERRUNS_PER_10K:
                     reasons["degraded"].append(f"{p}: {c} {key.replace('_', ' ')} in {n} ticks "
                                                f"(> {OVERRUNS_PER_10K} per 10 000)")
+    # an overload qualifies every other reason (the stalls and watchdogs may be its doing):
+    # it is listed first whatever the verdict
+    over = [r for r in reasons["degraded"] if ": overloaded: " in r]
     for v in ORDER[:-1]:
         if reasons[v]:
-            return v, reasons[v]
+            return v, over + [r for r in reasons[v] if r not in over]
     return "ok", []
 
 

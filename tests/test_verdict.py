@@ -286,3 +286,27 @@ def test_host_stall_fail_policy_ends_the_run(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["verdict"] == "host_stall" and rc == verdict.EXIT["host_stall"], m["verdict_reasons"]
     assert any("host stall of" in r for r in m["verdict_reasons"])
+
+
+def test_an_overloaded_process_is_named_first_under_any_verdict():
+    """A process whose median tick (input wait + compute) is above half the period cannot keep up: a
+    `degraded` reason of its own, and listed first when another verdict (here the host stall
+    that its own lateness looks like) wins; at the threshold it is not flagged."""
+    d = verdict.decide
+    ok = {p: _meta() for p in ("plant", "slave", "master")}
+    slow = {**ok, "plant": {**_meta(), "timing": {**_meta()["timing"], "compute_us": {"p50": 700.0},
+                                                  "input_wait_us": {"p50": 39.0}}}}
+    v, why = d(events=[], metas=slow, mode="realtime", partial=False, period_s=0.001)
+    assert v == "degraded" and why[0].startswith("plant: overloaded: its median tick takes 739 us")
+    at = {**ok, "plant": {**_meta(), "timing": {**_meta()["timing"], "compute_us": {"p50": 450.0},
+                                                "input_wait_us": {"p50": 50.0}}}}
+    assert d(events=[], metas=at, mode="realtime", partial=False, period_s=0.001)[0] == "ok"
+    # the same compute time is fine at a 2 ms period
+    assert d(events=[], metas=slow, mode="realtime", partial=False, period_s=0.002)[0] == "ok"
+    hs = {"tick": 1065, "t_s": 1.065, "process": "plant", "kind": "host_stall", "stall_ms": 100.0,
+          "cause": "host stall of 100.0 ms (every process late): emulated time paused"}
+    brake = [{"tick": 983, "t_s": 0.983, "process": "plant", "kind": "brake", "cause": "c"}, hs]
+    v, why = d(events=brake, metas=slow, mode="realtime", partial=False, period_s=0.001)
+    assert v == "host_stall" and "overloaded" in why[0] and "during a host stall" in why[1]
+    # lock-step runs as fast as it can: no overload there
+    assert d(events=[], metas=slow, mode="lockstep", partial=False)[0] == "ok"
