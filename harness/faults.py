@@ -192,11 +192,11 @@ def _remove_run_sockets(run_id: str, victim: str):
         pass
 
 
-def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 30000) -> dict:
+def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 30000, extra=()) -> dict:
     """``kill -9`` of ``victim`` mid-run under ``teleop start`` (what scripts/start_all.sh
     runs): the survivors must notice, tick on to their safe states (each one's flag set at
     the end of its own record), exit by themselves with an error naming the victim, and
-    leave readable records."""
+    leave readable records.  ``extra``: further ``teleop start`` arguments."""
     from common.procutil import stop_groups
     run_id = f"f{victim[0]}{mode[0]}{os.getpid() % 10000}"
     out = (workdir / f"kill-{victim}-{mode}").resolve()
@@ -205,7 +205,7 @@ def kill_fault(sc_path, victim: str, mode: str, workdir: Path, ticks: int = 3000
     row = {"fault": f"kill -9 {victim} ({mode})"}
     cmd = [sys.executable, "-m", "harness.cli", "start", "--mode", mode, "--scenario", str(Path(sc_path).resolve()),
            "--run-id", run_id, "--out", str(out), "--ticks", str(ticks), "--peer-timeout", "20",
-           "--join-timeout", "60", "--no-figures"]
+           "--join-timeout", "60", "--no-figures", *extra]
     log = open(out / "start.log", "w")
     start = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True, cwd=str(ROOT))

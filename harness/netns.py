@@ -535,6 +535,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop the run after this many seconds (0: no limit)")
     p.add_argument("--no-report", action="store_true", help="no metrics.json / figures")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-rerun", action="store_true", help="no rerun recording (as teleop start --no-rerun)")
     p.add_argument("--cleanup", metavar="RUN_ID", help="only remove the namespaces of RUN_ID and exit")
     p.add_argument("--probe", action="store_true",
                    help="only report whether netns, tbf and netem work here and exit")

@@ -748,10 +748,11 @@ def test_three_process_lockstep_over_the_remote_stand_in_equals_quantised_refere
     from harness import sim as _sim
     from harness.compare import diff_runs
     paper = _P(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
-    ticks = 800
+    ticks = 400           # every tick's joint I/O is compared: the frames, not the run's length
     out = tmp_path / "can"
     r = subprocess.run([sys.executable, "-m", "harness.cli", "start", "--mode", "lockstep", "--joint-io", "can",
-                        "--ticks", str(ticks), "--out", str(out), "--no-figures", "--scenario", str(paper)],
+                        "--ticks", str(ticks), "--out", str(out), "--no-figures", "--no-rerun",
+                        "--scenario", str(paper)],
                        capture_output=True, text=True, timeout=240, start_new_session=True)
     assert r.returncode == 0, r.stderr[-2000:]
     _sim.run_reference(_config.load(paper), tmp_path / "ref", progress=False, ticks=ticks, joint_io="can")

@@ -79,8 +79,10 @@ CASCADE = {"plant": "master", "master": "plant"}
 def test_killed_process(tmp_path, victim, mode):
     """kill -9 of one process mid-run under ``teleop start``: the others notice, are not
     stopped by start but tick on to their safe states (each one's flag set on the last row
-    of its own record, read back here) and exit by themselves naming it; records survive."""
-    row = faults.kill_fault(PAPER, victim, mode, tmp_path, ticks=20000)
+    of its own record, read back here) and exit by themselves naming it; records survive.
+    8000 ticks: killed 2 s into the run (ticks / 4 of 1 ms, at most 3 s), thousands of ticks
+    before its end; no rerun recording (not looked at here)."""
+    row = faults.kill_fault(PAPER, victim, mode, tmp_path, ticks=8000, extra=("--no-rerun",))
     d = row["detail"]
     assert d["killed"], d
     assert d["ended_by_themselves"], d["errors"]          # not SIGTERMed by start

@@ -2,6 +2,7 @@
 not the harness, a process package imports only the library, no circle between packages."""
 from __future__ import annotations
 
+import ast
 import shutil
 import subprocess
 import sys
@@ -10,6 +11,25 @@ import pytest
 
 from harness import layout_check
 from conftest import ROOT
+
+_TREES: dict[str, ast.AST] = {}
+
+
+@pytest.fixture(autouse=True)
+def _parse_each_text_once(monkeypatch):
+    """The copies below hold the tree's own files but the one a test breaks: each source
+    text is parsed once for the module (layout_check only walks the trees, it does not
+    change them); a changed file is a new text, parsed anew.  The check itself runs in
+    full on every copy."""
+    parse = ast.parse
+
+    def parse_once(source, filename="<unknown>", *args, **kw):
+        if args or kw or not isinstance(source, str):
+            return parse(source, filename, *args, **kw)
+        if source not in _TREES:
+            _TREES[source] = parse(source, filename)
+        return _TREES[source]
+    monkeypatch.setattr(layout_check.ast, "parse", parse_once)
 
 
 def test_the_tree_keeps_the_layout():

@@ -33,10 +33,13 @@ from harness.system import build
 from conftest import PAPER, ROOT
 
 # shortened paper scenario for the bit-exact comparisons (every tick of every signal); one
-# length for all of them, so that one cached reference run of the paper serves the four
-# tests that compare with it (a lock-step tick of three processes costs ms on two cores)
+# length for them, so that one cached reference run of the paper serves the tests that
+# compare with it, and one three-process paper run (the two_runs fixture's run A) serves
+# the plain and the run-id isolation tests (a lock-step tick of three processes costs ms
+# on two cores)
 TICKS = 1000
 SHORT = TICKS         # where six processes share two cores
+LATE = 300            # the late joiner's run: the join is checked, not the run's length
 RUN_TIMEOUT_S = 120   # generous: only there so that a broken run cannot hang the suite
 INPUTS = {"plant": ["joint_command"], "slave": ["joint_state", "master_command"],
           "master": ["slave_feedback"]}
@@ -175,11 +178,28 @@ def _scenario_variant(tmp_path: Path, name: str, replacements: dict[str, str]) -
 
 # --------------------------------------------------------------------------- lock-step == reference
 
-def test_lockstep_paper_equals_reference_bit_for_bit(procs, tmp_path, tmp_path_factory):
-    ref = _reference(PAPER, TICKS, tmp_path_factory)
-    run = tmp_path / "mp"
-    _wait_ok(procs.start_all(PAPER, _run_id("eq"), run, ticks=TICKS))
-    _assert_identical(ref, run, PAPER, TICKS)
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    """Two lock-step runs at the same time under different run ids: the paper scenario (A)
+    and a variant with another force (B).  A is also the plain paper run compared with the
+    reference below: one three-process paper run serves both tests."""
+    tmp = tmp_path_factory.mktemp("two-runs")
+    scen_b = _scenario_variant(tmp, "force25", {"base_n = 20.0": "base_n = 25.0"})
+    run_a, run_b = tmp / "a", tmp / "b"
+    ps = Procs()
+    try:
+        pa = ps.start_all(PAPER, _run_id("ia"), run_a, ticks=SHORT)
+        pb = ps.start_all(scen_b, _run_id("ib"), run_b, ticks=SHORT)
+        _wait_ok(pa)
+        _wait_ok(pb)
+    finally:
+        ps.close()
+    return run_a, run_b, scen_b
+
+
+def test_lockstep_paper_equals_reference_bit_for_bit(two_runs, tmp_path_factory):
+    run_a, _, _ = two_runs
+    _assert_identical(_reference(PAPER, TICKS, tmp_path_factory), run_a, PAPER, TICKS)
 
 
 def test_lockstep_with_link_delays_equals_reference(procs, tmp_path, tmp_path_factory):
@@ -219,18 +239,13 @@ def test_lockstep_scheme_equals_reference(procs, tmp_path, tmp_path_factory):
 
 # --------------------------------------------------------------------------- run-id isolation
 
-def test_two_runs_with_different_run_ids_do_not_hear_each_other(procs, tmp_path, tmp_path_factory):
-    scen_b = _scenario_variant(tmp_path, "force25", {"base_n = 20.0": "base_n = 25.0"})
+def test_two_runs_with_different_run_ids_do_not_hear_each_other(two_runs, tmp_path_factory):
+    run_a, run_b, scen_b = two_runs
     assert config.load(scen_b).human.force.base_n == 25.0
     ref_a = _reference(PAPER, SHORT, tmp_path_factory)
     ref_b = _reference(scen_b, SHORT, tmp_path_factory)
     diffs, _, _ = diff_runs(ref_a, ref_b)
     assert max(diffs.values()) > 0.0          # the two scenarios give different records
-    run_a, run_b = tmp_path / "a", tmp_path / "b"
-    pa = procs.start_all(PAPER, _run_id("ia"), run_a, ticks=SHORT)
-    pb = procs.start_all(scen_b, _run_id("ib"), run_b, ticks=SHORT)
-    _wait_ok(pa)
-    _wait_ok(pb)
     _assert_identical(ref_a, run_a, PAPER, SHORT)
     _assert_identical(ref_b, run_b, scen_b, SHORT)
 
@@ -314,10 +329,10 @@ def test_frozen_slave_ends_a_lockstep_run_at_the_peer_timeout(procs, tmp_path):
 # --------------------------------------------------------------------------- a process started later
 
 def test_process_started_later_joins_the_run(procs, tmp_path, tmp_path_factory):
-    ref = _reference(PAPER, SHORT, tmp_path_factory)
+    ref = _reference(PAPER, LATE, tmp_path_factory)
     run = tmp_path / "mp"
     rid = _run_id("late")
-    ps = {n: procs.start(n, PAPER, rid, run, ticks=SHORT) for n in ("plant", "master")}
+    ps = {n: procs.start(n, PAPER, rid, run, ticks=LATE) for n in ("plant", "master")}
     deadline = time.monotonic() + RUN_TIMEOUT_S
     while not all("listening on" in _stderr(p) for p in ps.values()):
         assert time.monotonic() < deadline
@@ -326,9 +341,9 @@ def test_process_started_later_joins_the_run(procs, tmp_path, tmp_path_factory):
     for n, p in ps.items():
         assert p.poll() is None, f"{n} did not wait for the slave:\n{_stderr(p)}"
     assert "start received" not in _stderr(ps["master"])
-    ps["slave"] = procs.start("slave", PAPER, rid, run, ticks=SHORT)
+    ps["slave"] = procs.start("slave", PAPER, rid, run, ticks=LATE)
     _wait_ok(ps)
-    _assert_identical(ref, run, PAPER, SHORT)
+    _assert_identical(ref, run, PAPER, LATE)
 
 
 # --------------------------------------------------------------------------- real time

@@ -54,7 +54,8 @@ def run_id():
 def _netns_run(run_id, out: Path, *extra, ticks=TICKS, mode="lockstep"):
     cmd = [sys.executable, "-m", "harness.netns", "--run-id", run_id, "--out", str(out),
            "--scenario", str(PAPER), "--mode", mode, "--ticks", str(ticks), "--no-report",
-           "--timeout", str(RUN_TIMEOUT_S - 10), "--join-timeout", "30", "--peer-timeout", "30", *extra]
+           "--timeout", str(RUN_TIMEOUT_S - 10), "--join-timeout", "30", "--peer-timeout", "30",
+           "--no-rerun", *extra]          # no test here looks at a rerun recording
     try:
         return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     except subprocess.TimeoutExpired as e:

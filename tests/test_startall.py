@@ -1,7 +1,8 @@
 """``teleop start`` (what scripts/start_all.sh runs, minus the bootstrap).
 
 Success, one process failing (killed), SIGINT, and ``--except`` (a process started by
-hand).  Lock-step, shortened runs; no assertion on wall-clock time.  ``teleop start`` is
+hand).  Lock-step, shortened runs; only the success run makes the rerun recording (the
+others pass ``--no-rerun``: they do not look at it); no assertion on wall-clock time.  ``teleop start`` is
 started in its own session; every process it (or the test) started is killed by process
 group in a finally, whatever happened.
 """
@@ -235,6 +236,8 @@ def test_start_lockstep_success(start, tmp_path_factory):
     missing = set(ref_metrics) - set(m)
     assert not missing, f"reference metrics keys missing from metrics.json: {sorted(missing)}"
     assert m["partial"] is False
+    # the default (no --no-rerun): the processes' rerun files merged into one recording
+    assert (d / "recording.rrd").stat().st_size > 0
     # started by `teleop start`, the lock-step run still equals the reference bit for bit
     r = _compare(ref, d)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -242,7 +245,7 @@ def test_start_lockstep_success(start, tmp_path_factory):
 
 
 def test_start_reports_the_killed_process_and_stops_the_others(start):
-    s = start("--ticks", str(LONG))
+    s = start("--ticks", str(LONG), "--no-rerun")
     s.wait_running()
     kids = s.children()
     assert set(kids) == set(NAMES), kids
@@ -263,7 +266,7 @@ def test_start_reports_the_killed_process_and_stops_the_others(start):
 def sigint_run(tmp_path_factory):
     """One ``teleop start`` interrupted with SIGINT mid-run (shared by two tests)."""
     out = tmp_path_factory.mktemp("sigint")
-    s = Start(out / "run", _run_id("int"), "--ticks", str(LONG))
+    s = Start(out / "run", _run_id("int"), "--ticks", str(LONG), "--no-rerun")
     try:
         s.wait_running()
         kids = s.children()
@@ -302,7 +305,7 @@ def test_start_sigint_exit_status_is_130(sigint_run):
 def test_start_except_slave_prints_its_command(start, tmp_path_factory):
     ref, _ = _reference(tmp_path_factory)
     rid = _run_id("exc")
-    s = start("--ticks", str(TICKS), "--except", "slave", run_id=rid)
+    s = start("--ticks", str(TICKS), "--except", "slave", "--no-rerun", run_id=rid)
     deadline = time.monotonic() + TIMEOUT_S
     cmd = None
     while cmd is None:

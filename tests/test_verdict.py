@@ -138,6 +138,10 @@ def test_report_of_a_run_that_ended_before_its_first_row(tmp_path):
 
 # ----------------------------------------------------------------------- real-time runs
 
+# 2 s: the freeze comes 1.5 s after the run's start message (tick ~1200), leaving ~800 ticks
+# after it (more than the longest watchdog, 100 ticks, and the 0.2 s window looked at)
+RT_TICKS = 2000
+
 def _start(tmp_path, tag, ticks, *extra):
     out = tmp_path / tag
     cmd = [sys.executable, "-m", "harness.cli", "start", "--ticks", str(ticks), "--out", str(out),
@@ -204,7 +208,7 @@ def test_frozen_process_in_real_time(tmp_path, who):
     naming the cause), non-zero exit, verdict safety_stop, finite records.  All three at
     once (what a host stall is): emulated time pauses, no watchdog trips, a host_stall event
     in every process."""
-    p, out, log = _start(tmp_path, f"frz{who}", 3000)
+    p, out, log = _start(tmp_path, f"frz{who}", RT_TICKS)
     try:
         deadline = time.monotonic() + 120
         pids = _pids(out, deadline)
@@ -258,7 +262,7 @@ def test_frozen_process_in_real_time(tmp_path, who):
 
 
 def test_host_stall_fail_policy_ends_the_run(tmp_path):
-    p, out, log = _start(tmp_path, "stallfail", 3000, "--host-stall", "fail")
+    p, out, log = _start(tmp_path, "stallfail", RT_TICKS, "--host-stall", "fail")
     try:
         deadline = time.monotonic() + 120
         pids = _pids(out, deadline)
