@@ -373,7 +373,7 @@ def test_killed_process_and_stale_sockets_leave_nothing(xdg, cleanup, tmp_path):
     for n in NAMES:
         _stale_socket(os.path.join(d, f"{n}.sock"))
     out2 = tmp_path / "run2"
-    p = _start(procs, run_ids, run_id, out2, 300)
+    p = _start(procs, run_ids, run_id, out2, 100)         # it only has to listen over them
     p.wait(180)
     assert "all three processes ready" in _log(out2, run_id), _log(out2, run_id)   # listened over them
     for n in NAMES:

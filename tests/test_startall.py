@@ -28,7 +28,7 @@ from harness import report
 from harness.sim import run_reference
 from conftest import PAPER, ROOT, sigint_default
 
-TICKS = 800
+TICKS = 400             # start's handling of its processes is checked, not the run's length
 LONG = 100_000          # a run far longer than the test: it is stopped mid-run
 TIMEOUT_S = 120         # generous: only there so that a broken run cannot hang the suite
 
