@@ -251,8 +251,8 @@ class _Peers:
     """Real time's stand-in for ``_Watchdog``: no thread.  Nothing blocks in a real-time tick,
     so there is no wait to wake or to time out; the peers that are gone (liveliness tokens,
     updated by Zenoh's callback) are read where the loop needs them.  The watchdog thread
-    woke every 5 ms at the process's real-time priority, 600 wake-ups a second on the
-    emulator's two CPUs for nothing."""
+    waited in 5 ms steps at the process's real-time priority: 460-510 wake-ups a second per
+    process (docs/realtime.md), for nothing in real time."""
 
     reason = ""
 
