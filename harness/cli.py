@@ -194,7 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
     from .study import add_arguments as study_args
     study_args(sd)
     studies = {"transparency": "harness.transparency", "boundary": "harness.stability"}
-    sd.set_defaults(fn=lambda a: __import__(studies.get(a.what, "harness.study"), fromlist=["main"]).main(a))
+
+    def run_study(a):
+        if a.what in studies and a.mode != "reference":
+            raise ValueError(f"--mode {a.mode}: only for teleop study delay and loss (the {a.what} "
+                             f"study {'runs in one process' if a.what == 'transparency' else 'runs nothing'})")
+        return __import__(studies.get(a.what, "harness.study"), fromlist=["main"]).main(a)
+    sd.set_defaults(fn=run_study)
     sw = sub.add_parser("sweep", help="scenario keys over values, one reference run per cell (resumable)",
                         description=__import__("harness.sweep", fromlist=["__doc__"]).__doc__,
                         formatter_class=argparse.RawDescriptionHelpFormatter)

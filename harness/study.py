@@ -63,6 +63,14 @@ DEFAULT_LOSSES = "0,0.05,0.1,0.2"
 LOSS_STUDY_DELAY = "5"
 REFERENCE_NOTE = ("in-process reference runs (harness.sim.run_reference): equal bit for bit to "
                   "the lock-step three-process run of the same scenario")
+MODE_NOTES = {"reference": REFERENCE_NOTE,
+              "lockstep": "three processes in lock-step (teleop start --mode lockstep): equal bit for "
+                          "bit to the reference runs",
+              "realtime": "three processes at 1 kHz (teleop start), one run at a time: each row "
+                          "carries the run's verdict and its timing; its errors include the host's"}
+# --mode realtime: the timing columns each row gains (timing_quality)
+TIMING_KEYS = ("verdict", "lowest_fresh_input_rate", "lowest_fresh_link", "overruns_max",
+               "missed_cycles_max", "host_stalls")
 
 
 def add_arguments(p) -> None:
@@ -95,6 +103,10 @@ def add_arguments(p) -> None:
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes, default 1)")
+    p.add_argument("--mode", choices=("reference", "lockstep", "realtime"), default="reference",
+                   help="study delay/loss: each run in one process (default), or as the three "
+                        "processes in lock-step, or in real time (one at a time; the rows gain the "
+                        "verdict and the timing)")
     p.add_argument("--keep-records", action="store_true", help="keep each run's record.arrows")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -381,11 +393,16 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                 ticks: int | None = None, jobs: int = 1, progress: bool = True,
                 keep_records: bool = False, scenario_path: str | None = None,
                 schemes: list[str] | None = None, force: str = "estimated",
-                losses: list[float] | None = None) -> dict:
+                losses: list[float] | None = None, mode: str = "reference") -> dict:
     """Run the sweep, write ``study.json`` and ``delay_study.png`` in ``out``; return the
     study dictionary.  ``losses``: a loss study instead (``delays``: its one delay),
-    ``loss_study.png``."""
+    ``loss_study.png``.  ``mode``: how each run runs (``run_one``)."""
     from common import config
+    if mode not in MODES:
+        raise ValueError(f"--mode: one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "realtime" and jobs > 1:
+        # runs side by side would share the CPUs and measure each other, not the scheme
+        raise ValueError(f"--mode realtime runs one run at a time on this machine: drop --jobs {jobs}")
     if not 0.0 <= loss <= 1.0:
         raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
     if losses is not None and len(delays) != 1:
@@ -427,7 +444,7 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                       f"({res['wall_time_s']:.1f} s)", file=sys.stderr)
             bar.update(1)
 
-    run_many([(j[2], j[3]) for j in jobs_list], jobs, done, keep_records)
+    run_many([(j[2], j[3]) for j in jobs_list], jobs, done, keep_records, mode)
     if bar is not None:
         bar.close()
     runs = []
@@ -441,14 +458,14 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                "stable": r["status"] in ("ok", "degraded")}
         if sch != "paper":
             run["label"], run["force"] = label, force
-        run.update({k: m.get(k) for k in ROW_METRICS})
+        run.update({k: m.get(k) for k in ROW_METRICS + (TIMING_KEYS if mode == "realtime" else ())})
         runs.append(run)
     x = "loss_p" if losses is not None else "delay_ticks"
     study = {
         "study": "loss" if losses is not None else "delay",
         "x": x,
-        "mode": "reference",
-        "note": REFERENCE_NOTE,
+        "mode": mode,
+        "note": MODE_NOTES[mode],
         "scenario": scenario_path,
         "ticks": sc.run.ticks,
         "period_s": dt,
@@ -464,7 +481,8 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
         "bounds": dict(BOUNDS),
         "force_blowup_n": FORCE_BLOWUP_N,
         "runs": runs,
-        "rows": [{k: r.get(k) for k in ROW_KEYS} for r in runs],
+        "rows": [{k: r.get(k) for k in ROW_KEYS + (TIMING_KEYS if mode == "realtime" else ())}
+                 for r in runs],
         "summary": _summary(runs, [label for _, _, label in lines], x),
         "wall_time_s": time.perf_counter() - t0,
     }
@@ -640,7 +658,7 @@ def main(args) -> int:
     study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
                         ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
                         keep_records=bool(g("keep_records", False)), scenario_path=scenario_path,
-                        schemes=schemes, force=force, losses=losses)
+                        schemes=schemes, force=force, losses=losses, mode=g("mode", "reference"))
     _print_summary(study)
     print(f"wrote {out / 'study.json'} and {out / figure_name(study)} ({study['wall_time_s']:.1f} s)")
     return 0

@@ -133,3 +133,25 @@ def test_loss_study_bad_arguments_name_the_option(argv, key, tmp_path):
     with pytest.raises(ValueError, match=key):
         study.main(args)
     assert not (tmp_path / "study.json").exists()
+
+
+def test_a_realtime_study_carries_each_runs_verdict_and_timing(tmp_path):
+    """--mode realtime: each run as the three processes at 1 kHz; the row's verdict is the
+    run's own (metrics.json) and its lowest fresh-input rate the lowest over the processes'
+    links (meta_<process>.json)."""
+    p = argparse.ArgumentParser()
+    study.add_arguments(p)
+    args = p.parse_args(["--delays", "3", "--master", "ideal", "--ticks", "300", "--out", str(tmp_path),
+                         "--quiet", "--mode", "realtime"])
+    assert study.main(args) == 0
+    s = json.loads((tmp_path / "study.json").read_text())
+    assert s["mode"] == "realtime" and "1 kHz" in s["note"]
+    (row,) = s["rows"]
+    run = tmp_path / s["runs"][0]["run_dir"]
+    metas = [json.loads((run / f"meta_{n}.json").read_text()) for n in ("plant", "slave", "master")]
+    assert {m["mode"] for m in metas} == {"realtime"}
+    low = min(i["fresh_input_rate"] for m in metas for i in m["timing"]["inputs"].values())
+    assert row["lowest_fresh_input_rate"] == low and row["delay_ticks"] == 3
+    assert row["verdict"] == json.loads((run / "metrics.json").read_text())["verdict"]
+    with pytest.raises(ValueError, match="drop --jobs 2"):
+        study.main(p.parse_args(["--mode", "realtime", "--jobs", "2", "--out", str(tmp_path / "x")]))
