@@ -63,6 +63,7 @@ DEFAULT_LOSSES = "0,0.05,0.1,0.2"
 LOSS_STUDY_DELAY = "5"
 REFERENCE_NOTE = ("in-process reference runs (harness.sim.run_reference): equal bit for bit to "
                   "the lock-step three-process run of the same scenario")
+MODES = ("reference", "lockstep", "realtime")
 MODE_NOTES = {"reference": REFERENCE_NOTE,
               "lockstep": "three processes in lock-step (teleop start --mode lockstep): equal bit for "
                           "bit to the reference runs",
@@ -103,7 +104,7 @@ def add_arguments(p) -> None:
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes, default 1)")
-    p.add_argument("--mode", choices=("reference", "lockstep", "realtime"), default="reference",
+    p.add_argument("--mode", choices=MODES, default="reference",
                    help="study delay/loss: each run in one process (default), or as the three "
                         "processes in lock-step, or in real time (one at a time; the rows gain the "
                         "verdict and the timing)")
@@ -250,7 +251,6 @@ KEEP = ("pos_err_rms_mm", "pos_err_max_mm", "force_err_rms_n", "force_err_max_n"
 
 
 LOCKSTEP_TIMEOUT_S = 1800.0    # one lock-step cell (three processes) at most
-MODES = ("reference", "lockstep", "realtime")
 
 
 def _run_processes(sc, d: Path, mode: str = "lockstep") -> str | None:

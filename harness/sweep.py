@@ -39,12 +39,12 @@ from pathlib import Path
 from common.config import DEFAULT_SCENARIO
 
 from . import cluster as _cluster
+from .study import MODES, TIMING_KEYS
 
 COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
            "channel_energy_min_j")
 # --mode realtime adds the run's verdict and its timing (study.timing_quality)
-REALTIME_COLUMNS = ("verdict", "lowest_fresh_input_rate", "lowest_fresh_link", "overruns_max",
-                    "missed_cycles_max", "host_stalls")
+REALTIME_COLUMNS = TIMING_KEYS
 CHANNEL_LINKS = ("plant_to_slave", "slave_to_plant", "master_to_slave", "slave_to_master")
 
 
@@ -63,7 +63,7 @@ def add_arguments(p) -> None:
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="run the cells on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead "
                         "of local processes (--jobs is then unused)")
-    p.add_argument("--mode", choices=("reference", "lockstep", "realtime"), default="reference",
+    p.add_argument("--mode", choices=MODES, default="reference",
                    help="each cell: the in-process reference run (default), the three processes "
                         "in lock-step, or the three processes in real time (one cell at a time; "
                         "adds the verdict and the timing columns)")

@@ -207,6 +207,7 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
                     f"{w[2]['stall_ms']:.0f} ms ({w[2]['cause']}): the run is spoiled by the host")
             else:
                 reasons["safety_stop"].append(f"{e['process']} {e['kind']} at tick {e['tick']}: {e['cause']}")
+    overloads = []          # real time: processes that cannot keep up (they qualify the rest)
     if mode == "realtime":
         for p, m in sorted(metas.items()):
             t = m.get("timing") or {}
@@ -222,7 +223,7 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
                 # a stall of the host and a process that cannot keep up look alike from the
                 # outside (every process late at once): the median work of a tick (inputs,
                 # node, outputs, records) tells them apart
-                reasons["degraded"].append(
+                overloads.append(
                     f"{p}: overloaded: its median tick takes {comp:.0f} us, over "
                     f"{OVERLOAD_FRACTION:g} of the {period_s * 1e6:.0f} us period - this machine "
                     f"cannot run this scenario in real time; late wake-ups and host stalls in "
@@ -232,12 +233,12 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
                 if c is not None and c * 10_000 / n > OVERRUNS_PER_10K:
                     reasons["degraded"].append(f"{p}: {c} {key.replace('_', ' ')} in {n} ticks "
                                                f"(> {OVERRUNS_PER_10K} per 10 000)")
-    # an overload qualifies every other reason (the stalls and watchdogs may be its doing):
-    # it is listed first whatever the verdict
-    over = [r for r in reasons["degraded"] if ": overloaded: " in r]
+    # an overload makes the run degraded and qualifies every other reason (the stalls and
+    # watchdogs may be its doing): it is listed first whatever the verdict
+    reasons["degraded"] = overloads + reasons["degraded"]
     for v in ORDER[:-1]:
         if reasons[v]:
-            return v, over + [r for r in reasons[v] if r not in over]
+            return v, overloads + [r for r in reasons[v] if r not in overloads]
     return "ok", []
 
 
