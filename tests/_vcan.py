@@ -58,8 +58,15 @@ class GuestRun:
 
 
 def _report(line: str) -> None:
-    """A line on the terminal even while pytest captures the output."""
+    """A line on the terminal even while pytest captures the output.  In a pytest-xdist
+    worker (scripts/test.sh runs the suite on several) the worker has no terminal: the line
+    goes to the file the controller prints at the end (tests/conftest.py, ``REPORT_ENV``)."""
     cfg = _state.get("config")
+    shared = os.environ.get("TELEOP_TEST_REPORT")
+    if cfg is not None and hasattr(cfg, "workerinput") and shared:
+        with open(shared, "a") as f:
+            f.write(line.strip("\n") + "\n")
+        return
     tr = cfg.pluginmanager.get_plugin("terminalreporter") if cfg is not None else None
     cap = cfg.pluginmanager.get_plugin("capturemanager") if cfg is not None else None
     if tr is not None and cap is not None:

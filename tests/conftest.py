@@ -15,3 +15,33 @@ def sigint_default():
     its Ctrl-C handler - the child would sit out the test's SIGINT."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+REPORT_ENV = "TELEOP_TEST_REPORT"   # lines the xdist workers leave for the controller's summary
+
+
+def pytest_configure(config):
+    """On the controller (or a plain run): a file for the workers' report lines (the vcan
+    guest's outcome and times, tests/_vcan.py); workers inherit its name in the environment."""
+    import os
+    import tempfile
+    if not hasattr(config, "workerinput") and REPORT_ENV not in os.environ:
+        fd, path = tempfile.mkstemp(prefix="teleop-test-report-", suffix=".txt")
+        os.close(fd)
+        os.environ[REPORT_ENV] = path
+        config._teleop_report = path
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    import os
+    path = getattr(config, "_teleop_report", None)
+    if not path:
+        return
+    try:
+        with open(path) as f:
+            lines = f.read().splitlines()
+    finally:
+        os.unlink(path)
+        os.environ.pop(REPORT_ENV, None)
+    for ln in lines:
+        terminalreporter.write_line(ln)
