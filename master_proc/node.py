@@ -48,22 +48,24 @@ class MasterNode(Node):
     def tick(self, k, inputs, ages):
         row = None
         if k >= 1:
-            fb = self._Fb.from_values(inputs[self._fb])
+            vals = inputs[self._fb]
             age = ages[self._fb]
             tmo = self.tmo
             # no feedback, or the slave in its safe state: stop rendering force
             lost = bool(tmo and age >= tmo)
-            told = fb.slave_safe > 0.5
+            told = vals[-1] > 0.5                      # slave_safe, last in both feedbacks
             render = not lost and not told
             if self._paper:
+                fb = self._Fb.from_values(vals)
                 self.state, diag = self.m.step(self.state, fb, k - 1, render=render)
             else:
-                self.state, diag = self.m.step(self.state, fb, k - 1, render=render,
-                                               stamp=k - self._lag - age)
+                self.state, diag = self.m.step_values(self.state, vals, k - 1, render=render,
+                                                      stamp=k - self._lag - age)
             self.rendering = render
             # master_feedback_lost: 1 the feedback timed out, 2 the slave reports its safe state
             row = (k - 1, (k - 1) * self.dt) + diag + (1.0 if lost else 2.0 if told else 0.0, float(age))
-        out = {self.outputs[0]: self.m.output(self.state, k).values()} if k < self.N else {}
+        out = ({self.outputs[0]: self.m.output(self.state, k).values() if self._paper
+                else self.m.output_values(self.state, k)} if k < self.N else {})
         return self.guard(k, out), row
 
     rendering = True

@@ -41,10 +41,8 @@ from typing import NamedTuple
 
 from common.linalg import Vec
 from common.schema import SchemeCommand, SchemeFeedback
-from common.schemes import dot, fresh, split_energy, tdpa_force, wave_master
+from common.schemes import fresh, split_energy, tdpa_force, wave_master
 from common.trajectory import DesiredForce, make_path
-
-from .master import human_intent
 
 
 PUSH_BLEND_N = 1.0     # [N]: below this felt force the push direction is the fed-back normal
@@ -55,6 +53,20 @@ PUSH_BLEND_N = 1.0     # [N]: below this felt force the push direction is the fe
 # its workspace boundary (the operator leaning on a surface whose feedback is late) stays
 # finite instead of dividing by det J_m -> 0.
 SINGULAR_REACH_FRACTION = 0.065
+# A shortcut of that test, exact in its outcome (the master's step): sigma_min^2 =
+# det^2 / sigma_max^2 >= det^2 / |J|_F^2 and |J|_F^2 = |x|^2 + l1^2 <= (l0 + l1)^2 + l1^2, so
+# det^2 >= SURELY_REGULAR eps^2 ((l0 + l1)^2 + l1^2) means sigma_min^2 >= 1.001 eps^2, and the
+# computed sigma_min^2 is then >= eps^2 as well: its rounding error is below 1e-7 |J|_F^2 (the
+# square root of a difference that may cancel), |J|_F^2 <= 2 reach^2 = 473 eps^2, so below
+# 5e-5 eps^2, far inside the 1e-3 eps^2 of room.  Only nearer the singularity is sigma_min^2
+# computed (for the paper's arm: |sin q_1| < 0.29).
+SURELY_REGULAR = 1.001
+
+
+def _sigma_min2(J00: float, J01: float, J10: float, J11: float, det: float) -> float:
+    """The smallest singular value squared of a 2x2 J (its determinant given)."""
+    fro = J00 * J00 + J01 * J01 + J10 * J10 + J11 * J11
+    return 0.5 * (fro - math.sqrt(max(fro * fro - 4.0 * det * det, 0.0)))
 
 
 def dls_inverse(J00: float, J01: float, J10: float, J11: float, mu2: float):
@@ -76,31 +88,6 @@ class SchemeMasterState(NamedTuple):
     last_stamp: int     # stamp of the last feedback used (wave)
 
 
-def rk4_device(acc, q: Vec, qd: Vec, dt: float, substeps: int):
-    """Classical RK4 of qdd = acc(s, q, qd) over [0, dt] in ``substeps`` steps; returns
-    (q, qd) at dt and the ``acc`` extra outputs of the first evaluation."""
-    h = dt / substeps
-    a0, a1 = q
-    u0, u1 = qd
-    first = None
-    for i in range(substeps):
-        s = i * h
-        k1a, k1b, extra = acc(s, a0, a1, u0, u1)
-        if first is None:
-            first = extra
-        k2a, k2b, _ = acc(s + 0.5 * h, a0 + 0.5 * h * u0, a1 + 0.5 * h * u1,
-                          u0 + 0.5 * h * k1a, u1 + 0.5 * h * k1b)
-        k3a, k3b, _ = acc(s + 0.5 * h, a0 + 0.5 * h * (u0 + 0.5 * h * k1a),
-                          a1 + 0.5 * h * (u1 + 0.5 * h * k1b), u0 + 0.5 * h * k2a, u1 + 0.5 * h * k2b)
-        k4a, k4b, _ = acc(s + h, a0 + h * (u0 + 0.5 * h * k2a), a1 + h * (u1 + 0.5 * h * k2b),
-                          u0 + h * k3a, u1 + h * k3b)
-        a0 += h * (u0 + h / 6.0 * (k1a + k2a + k3a))
-        a1 += h * (u1 + h / 6.0 * (k1b + k2b + k3b))
-        u0 += h / 6.0 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a)
-        u1 += h / 6.0 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
-    return (a0, a1), (u0, u1), first
-
-
 class SchemeMaster:
     command_type = SchemeCommand
     feedback_type = SchemeFeedback
@@ -119,6 +106,14 @@ class SchemeMaster:
         self.b, self.ki, self.bh, self.substeps, self.ramp = b, k_i, b_h, substeps, ramp_s
         self.kh = k_h             # > 0: the impedance operator (a preloaded spring, no integral)
         self.sigma_min2 = (SINGULAR_REACH_FRACTION * sum(arm.l)) ** 2
+        # the device's constants (Arm.terms2), the gains and the singularity test, unpacked
+        # once a tick; sure: SURELY_REGULAR eps2 |J|_F^2 with the largest |J|_F^2 of the arm,
+        # (l0 + l1)^2 + l1^2 (1 + 1e-9 for the rounding of the computed J)
+        l0, l1 = arm.l
+        sure = SURELY_REGULAR * self.sigma_min2 * ((l0 + l1) ** 2 + l1 * l1) * (1.0 + 1e-9)
+        self._c = arm.k2 + self.Kp + self.Kv + self.Ki + (self.sigma_min2, sure)
+        # the last output's kinematics: step() of the same state and tick reuses them
+        self._out = None
 
     @classmethod
     def from_scenario(cls, sc):
@@ -133,11 +128,26 @@ class SchemeMaster:
         q = self.arm.ik(x_s0, self.elbow)
         return SchemeMasterState(tuple(q), (0.0, 0.0), (0.0, 0.0), 0.0, (0.0, 0.0), 0.0, 0.0, -1)
 
-    def output(self, st: SchemeMasterState, k: int) -> SchemeCommand:
+    def _pose(self, st: SchemeMasterState, k: int):
+        """(x, y, J00, J01, J10, J11, xd_0, xd_1, lambda_sd) of state ``st`` at tick k: the
+        output's, reused by the step of the same state and tick."""
+        o = self._out
+        if o is not None and o[0] is st and o[1] == k:
+            return o[2]
         (q0, q1), (v0, v1) = st.q, st.qd
         x, y, J00, J01, J10, J11 = self.arm.fkj2(q0, q1)
-        return SchemeCommand((x, y), (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1), self.force(k * self.dt),
-                             st.wave_u, st.e_in)
+        p = (x, y, J00, J01, J10, J11, J00 * v0 + J01 * v1, J10 * v0 + J11 * v1, self.force(k * self.dt))
+        self._out = (st, k, p)
+        return p
+
+    def output_values(self, st: SchemeMasterState, k: int) -> tuple[float, ...]:
+        """``output(st, k).values()`` without the message object (the node's path)."""
+        x, y, _, _, _, _, xd0, xd1, lam_sd = self._pose(st, k)
+        u0, u1 = st.wave_u
+        return (x, y, xd0, xd1, lam_sd, u0, u1, st.e_in)
+
+    def output(self, st: SchemeMasterState, k: int) -> SchemeCommand:
+        return SchemeCommand.from_values(self.output_values(st, k))
 
     def step(self, st: SchemeMasterState, fb: SchemeFeedback, k: int, render: bool = True,
              stamp: int = 0):
@@ -145,93 +155,139 @@ class SchemeMaster:
         delivered (the wave scheme uses each once).  ``render = False`` (no feedback, or the
         slave in its safe state): no force rendered and none pushed, the integrals hold, the
         channel takes no energy (F_m = 0, u_m = 0)."""
-        arm, dt = self.arm, self.dt
-        x_d, q_d, vd0, vd1, lam_sd = human_intent(arm, self.path, self.force, self.elbow, k * dt)
-        lam_r = lam_sd * min(1.0, k * dt / self.ramp) if self.ramp > 0.0 else lam_sd
-        q0, q1 = st.q
-        v0, v1 = st.qd
-        xm, ym, J00, J01, J10, J11 = arm.fkj2(q0, q1)
-        xd = (J00 * v0 + J01 * v1, J10 * v0 + J11 * v1)
-        n = fb.jhat
-        Fs = (-fb.f[0], -fb.f[1])
+        return self.step_values(st, fb.values(), k, render, stamp)
+
+    def step_values(self, st: SchemeMasterState, fb, k: int, render: bool = True, stamp: int = 0):
+        """``step`` with the feedback as its payload values (``SchemeFeedback.values()``).
+
+        The arithmetic is that of the plain formulas in the module docstring, operation for
+        operation, so the results are the same bit for bit; where it is written differently
+        the difference is exact in IEEE arithmetic: K00 = -ls1 - ls12 = -y, (-a) * b =
+        -(a b), a - (-b) = a + b, and the RK4 stages are one loop instead of four calls."""
+        dt = self.dt
+        t = k * dt
+        xm, ym, J00, J01, J10, J11, xdm0, xdm1, lam_sd = self._pose(st, k)
+        x_d, (pv0, pv1) = self.path(t)                  # the human's intent (34)-(36)
+        xd0, xd1 = x_d
+        q_d = self.arm.ik(x_d, self.elbow)
+        lam_r = lam_sd * min(1.0, t / self.ramp) if self.ramp > 0.0 else lam_sd
+        lam_hat, fe0, fe1, jx, jy, xs0, xs1, _, _, wv0, wv1, e_s, _ = fb
         u = (0.0, 0.0)
         last = st.last_stamp
         e_in, e_out, ctl = st.e_in, st.e_out, 0.0
+        kind = self.kind
         if not render:
-            Fm = (0.0, 0.0)
-        elif self.kind == "wave":
+            Fm0 = Fm1 = 0.0
+        elif kind == "wave":
             use = fresh(stamp, last)
             last = max(last, stamp) if use else last
-            Fm, u = wave_master(xd, fb.wave if use else (0.0, 0.0), self.b)
-        elif self.kind == "tdpa":
-            Fm, ctl = tdpa_force(Fs, xd, fb.energy_in, e_out, dt)
+            (Fm0, Fm1), u = wave_master((xdm0, xdm1), (wv0, wv1) if use else (0.0, 0.0), self.b)
+        elif kind == "tdpa":
+            (Fm0, Fm1), ctl = tdpa_force((-fe0, -fe1), (xdm0, xdm1), e_s, e_out, dt)
         else:
-            Fm = Fs
-        p_m = dot(Fm, xd)
+            Fm0, Fm1 = -fe0, -fe1
+        p_m = Fm0 * xdm0 + Fm1 * xdm1
         e_in, e_out = split_energy(e_in, e_out, p_m, dt)
-        F0, F1 = -Fm[0], -Fm[1]                                         # rendered on the hand
+        F0, F1 = -Fm0, -Fm1                                             # rendered on the hand
         # the operator pushes along the force it feels (blended into the fed-back normal
         # below ~PUSH_BLEND_N): pushing a convex surface along a lagging direction buckles
-        g0, g1 = F0 + PUSH_BLEND_N * n[0], F1 + PUSH_BLEND_N * n[1]
+        g0, g1 = F0 + PUSH_BLEND_N * jx, F1 + PUSH_BLEND_N * jy
         gn = math.hypot(g0, g1)
-        n = (g0 / gn, g1 / gn) if gn > 0.0 else n
-        lam_f = n[0] * F0 + n[1] * F1
+        n0, n1 = (g0 / gn, g1 / gn) if gn > 0.0 else (jx, jy)
+        lam_f = n0 * F0 + n1 * F1
         tm0, tm1 = J00 * F0 + J10 * F1, J01 * F0 + J11 * F1             # tau_m = J^T F_fb
         if render:
-            fpush, bh = lam_r + (0.0 if self.kh else self.ki * st.int_f), self.bh
+            fpush, bh, kh = lam_r + (0.0 if self.kh else self.ki * st.int_f), self.bh, self.kh
         else:
-            fpush = bh = 0.0
-        kp0, kp1 = self.Kp
-        kv0, kv1 = self.Kv
-        ki0, ki1 = self.Ki
-        n0, n1 = n
-        (xd0, xd1), (vd0_, vd1_) = self.path(k * dt)
-        t2 = arm.terms2
-        kh = self.kh if render else 0.0
-        eps2 = self.sigma_min2
-
-        def acc(s, a0, a1, u0, u1):
-            G00, G01, G11, M0, M1, x, y, K00, K01, K10, K11, _, _ = t2(a0, a1, u0, u1)
-            dK = K00 * K11 - K01 * K10
-            # tangential task-space errors (the normal is the force law's), in joint space
-            d0, d1 = x - xd0 - vd0_ * s, y - xd1 - vd1_ * s
-            w0, w1 = K00 * u0 + K01 * u1 - vd0_, K10 * u0 + K11 * u1 - vd1_
-            dn, wn = n0 * d0 + n1 * d1, n0 * w0 + n1 * w1
-            d0, d1, w0, w1 = d0 - dn * n0, d1 - dn * n1, w0 - wn * n0, w1 - wn * n1
-            fro = K00 * K00 + K01 * K01 + K10 * K10 + K11 * K11
-            s2 = 0.5 * (fro - math.sqrt(max(fro * fro - 4.0 * dK * dK, 0.0)))   # sigma_min^2
-            if s2 >= eps2:
-                e0, e1 = (K11 * d0 - K01 * d1) / dK, (K00 * d1 - K10 * d0) / dK
-                f0, f1 = (K11 * w0 - K01 * w1) / dK, (K00 * w1 - K10 * w0) / dK
-                r0 = kp0 * e0 + kv0 * f0 + ki0 * st.int_e[0]
-                r1 = kp1 * e1 + kv1 * f1 + ki1 * st.int_e[1]
-                F0, F1 = (K11 * r0 - K10 * r1) / dK, (K00 * r1 - K01 * r0) / dK     # J^-T r
-            else:       # near a singularity: damped least squares, P = (J^T J + mu^2 I)^-1 J^T
-                P00, P01, P10, P11 = dls_inverse(K00, K01, K10, K11, (1.0 - s2 / eps2) * eps2)
-                e0, e1 = P00 * d0 + P01 * d1, P10 * d0 + P11 * d1
-                f0, f1 = P00 * w0 + P01 * w1, P10 * w0 + P11 * w1
-                r0 = kp0 * e0 + kv0 * f0 + ki0 * st.int_e[0]
-                r1 = kp1 * e1 + kv1 * f1 + ki1 * st.int_e[1]
-                F0, F1 = P00 * r0 + P10 * r1, P01 * r0 + P11 * r1                 # P^T r
-            Fn = n0 * F0 + n1 * F1
-            nf = fpush + bh * (n0 * (K00 * u0 + K01 * u1) + n1 * (K10 * u0 + K11 * u1)) + kh * dn
-            F0, F1 = F0 - Fn * n0 + nf * n0, F1 - Fn * n1 + nf * n1
-            th0, th1 = K00 * F0 + K10 * F1, K01 * F0 + K11 * F1              # tau_h = J^T F
-            g0, g1 = tm0 - th0 - M0, tm1 - th1 - M1
-            dG = G00 * G11 - G01 * G01
-            return (G11 * g0 - G01 * g1) / dG, (G00 * g1 - G01 * g0) / dG, ((th0, th1), (e0, e1))
-
-        qn, qdn, (th, (e0, e1)) = rk4_device(acc, st.q, st.qd, dt, self.substeps)
+            fpush = bh = kh = 0.0
+        M00, M01, M11, l0, l1, gr0, gr1, dm0, dm1, kp0, kp1, kv0, kv1, ki0, ki1, eps2, sure = self._c
+        ie0, ie1 = st.int_e
+        i0, i1 = ki0 * ie0, ki1 * ie1
+        cos, sin = math.cos, math.sin
+        # the device (1) with the operator's torque, RK4 over the tick, tau_m held; each
+        # stage at (pa, pb, va, vb) and time s into the tick gives the acceleration (qa, qb)
+        a0, a1 = q0, q1 = st.q
+        u0, u1 = v0, v1 = st.qd
+        nsub = self.substeps
+        h = dt / nsub
+        hh, h6 = 0.5 * h, h / 6.0
+        for i in range(nsub):
+            s0 = s = i * h
+            pa, pb, va, vb = a0, a1, u0, u1
+            for j in range(4):
+                # H, N = C qd + D qd + g, x, J of Arm.terms2 (its Jdot qd not needed):
+                # J = ((-y, -ls12), (x, lc12)), k = -ks
+                c1, s1 = cos(pa), sin(pa)
+                a01 = pa + pb
+                c12, s12 = cos(a01), sin(a01)
+                m01 = M01 * cos(pb)
+                ks = M01 * sin(pb)
+                w0 = va * va
+                sv = va + vb
+                ca1 = ks * w0
+                gg1 = gr1 * c12
+                G01 = m01 + M11
+                G00 = M00 + 2.0 * m01 + M11
+                N1 = ca1 + gg1 + dm1 * vb
+                N0 = ca1 - ks * (sv * sv) + gr0 * c1 + gg1 + dm0 * va
+                ls1, lc12, ls12 = l0 * s1, l1 * c12, l1 * s12
+                x, y = l0 * c1 + lc12, ls1 + ls12
+                dK = ls12 * x - y * lc12                                # det J
+                # tangential task-space errors (the normal is the force law's), in joint space
+                d0, d1 = x - xd0 - pv0 * s, y - xd1 - pv1 * s
+                xv0, xv1 = -(y * va + ls12 * vb), x * va + lc12 * vb    # the tip velocity J qd
+                w0, w1 = xv0 - pv0, xv1 - pv1
+                dn, wn = n0 * d0 + n1 * d1, n0 * w0 + n1 * w1
+                d0, d1, w0, w1 = d0 - dn * n0, d1 - dn * n1, w0 - wn * n0, w1 - wn * n1
+                # sigma_min^2 >= eps2: at once where SURELY_REGULAR says so, else from s2
+                if dK * dK >= sure or (s2 := _sigma_min2(y, ls12, x, lc12, dK)) >= eps2:
+                    e0, e1 = (lc12 * d0 + ls12 * d1) / dK, -(y * d1 + x * d0) / dK
+                    f0, f1 = (lc12 * w0 + ls12 * w1) / dK, -(y * w1 + x * w0) / dK
+                    r0 = kp0 * e0 + kv0 * f0 + i0
+                    r1 = kp1 * e1 + kv1 * f1 + i1
+                    H0, H1 = (lc12 * r0 - x * r1) / dK, (ls12 * r0 - y * r1) / dK     # J^-T r
+                else:       # near a singularity: damped least squares, P = (J^T J + mu^2 I)^-1 J^T
+                    P00, P01, P10, P11 = dls_inverse(-y, -ls12, x, lc12, (1.0 - s2 / eps2) * eps2)
+                    e0, e1 = P00 * d0 + P01 * d1, P10 * d0 + P11 * d1
+                    f0, f1 = P00 * w0 + P01 * w1, P10 * w0 + P11 * w1
+                    r0 = kp0 * e0 + kv0 * f0 + i0
+                    r1 = kp1 * e1 + kv1 * f1 + i1
+                    H0, H1 = P00 * r0 + P10 * r1, P01 * r0 + P11 * r1                 # P^T r
+                Fn = n0 * H0 + n1 * H1
+                nf = fpush + bh * (n0 * xv0 + n1 * xv1) + kh * dn
+                H0, H1 = H0 - Fn * n0 + nf * n0, H1 - Fn * n1 + nf * n1
+                th0, th1 = x * H1 - y * H0, lc12 * H1 - ls12 * H0             # tau_h = J^T F
+                g0, g1 = tm0 - th0 - N0, tm1 - th1 - N1
+                dG = G00 * M11 - G01 * G01
+                qa, qb = (M11 * g0 - G01 * g1) / dG, (G00 * g1 - G01 * g0) / dG
+                # RK4: k1 + k2 + k3 (positions) and k1 + 2 k2 + 2 k3 + k4 (velocities)
+                if j == 0:
+                    if i == 0:
+                        th_e = (th0, th1, e0, e1)       # the operator at the start of the tick
+                    Pa, Pb, Va, Vb = qa, qb, qa, qb
+                    c, s = hh, s0 + hh
+                elif j < 3:
+                    Pa, Pb, Va, Vb = Pa + qa, Pb + qb, Va + 2.0 * qa, Vb + 2.0 * qb
+                    if j == 2:
+                        c, s = h, s0 + h
+                else:
+                    Va, Vb = Va + qa, Vb + qb
+                    break
+                pa, pb, va, vb = a0 + c * va, a1 + c * vb, u0 + c * qa, u1 + c * qb
+            a0 += h * (u0 + h6 * Pa)
+            a1 += h * (u1 + h6 * Pb)
+            u0 += h6 * Va
+            u1 += h6 * Vb
+        th0, th1, e0, e1 = th_e
         if not render:
             e0 = e1 = 0.0
         int_f = st.int_f + (dt * (lam_r - lam_f) if render else 0.0)
-        new = SchemeMasterState(qn, qdn, (st.int_e[0] + dt * e0, st.int_e[1] + dt * e1), int_f,
-                                u, e_in, e_out, last)
-        xs = fb.x_s
-        pen = n[0] * (xm - xs[0]) + n[1] * (ym - xs[1])
-        diag = (x_d + q_d + st.q + (xm, ym, lam_sd, lam_f, st.int_f, 0.0, xs[0], xs[1], pen)
-                + th + (fb.lambda_hat, n[0], n[1], xs[0], xs[1])
-                + (tm0, tm1, v0, v1, xd[0], xd[1], F0, F1, p_m, st.e_in, st.e_out, ctl, fpush))
+        new = SchemeMasterState((a0, a1), (u0, u1), (ie0 + dt * e0, ie1 + dt * e1), int_f, u, e_in,
+                                e_out, last)
+        pen = n0 * (xm - xs0) + n1 * (ym - xs1)
+        diag = (xd0, xd1, q_d[0], q_d[1], q0, q1, xm, ym, lam_sd, lam_f, st.int_f, 0.0, xs0, xs1, pen,
+                th0, th1, lam_hat, n0, n1, xs0, xs1, tm0, tm1, v0, v1, xdm0, xdm1, F0, F1, p_m,
+                st.e_in, st.e_out, ctl, fpush)
         return new, diag
 
     def diag_columns(self) -> list[str]:

@@ -64,23 +64,96 @@ def test_open_inputs_give_the_transfer_function():
     assert G == pytest.approx(-k * c * b / (z - a), rel=1e-12)
 
 
-def test_rk4_map_is_the_codes_rk4():
-    """The device's RK4 (master_proc.schemes.rk4_device) on a linear ODE with the input
-    held equals the polynomial map of ``rk4_map``, for one and for several substeps."""
-    from master_proc.schemes import rk4_device
+def _rk4(acc, x0: np.ndarray, dt: float, substeps: int):
+    """Classical RK4 of the second-order system qdd = acc(s, q, qd) over [0, dt], the state
+    x = (q, qd): the reference both rk4_map and the scheme master's step are checked against."""
+    h = dt / substeps
+    x = np.array(x0, dtype=float)
+    n = len(x) // 2
+
+    def f(s, x):
+        return np.concatenate([x[n:], acc(s, x[:n], x[n:])])
+    for i in range(substeps):
+        s = i * h
+        k1 = f(s, x)
+        k2 = f(s + h / 2, x + h / 2 * k1)
+        k3 = f(s + h / 2, x + h / 2 * k2)
+        k4 = f(s + h, x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def test_rk4_map_is_rk4():
+    """``rk4_map`` on a linear ODE with the input held equals RK4, for one and for several
+    substeps (the scheme master's step is RK4: the next test)."""
     Ac = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0], [-900.0, 50.0, -30.0, 2.0],
                    [40.0, -1500.0, 1.0, -45.0]])
     Bc = np.array([[0.0], [0.0], [3.0], [-2.0]])
     u = 0.7
     x0 = np.array([0.01, -0.02, 0.3, 0.1])
-
-    def acc(s, a0, a1, u0, u1):
-        dd = Ac[2:] @ np.array([a0, a1, u0, u1]) + Bc[2:, 0] * u
-        return dd[0], dd[1], None
     for sub in (1, 3):
-        q, qd, _ = rk4_device(acc, tuple(x0[:2]), tuple(x0[2:]), 1e-3, sub)
+        x = _rk4(lambda s, q, qd: Ac[2:] @ np.concatenate([q, qd]) + Bc[2:, 0] * u, x0, 1e-3, sub)
         Phi, Gam = st.rk4_map(Ac, Bc, 1e-3, sub)
-        np.testing.assert_allclose(Phi @ x0 + Gam[:, 0] * u, list(q) + list(qd), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(Phi @ x0 + Gam[:, 0] * u, x, rtol=1e-12, atol=1e-15)
+
+
+def _operator_acc(m, fb, st_, k, render):
+    """The scheme master's device (1) with the operator of docs/schemes.md, written with the
+    general ``Arm.terms`` and matrices: qdd(s, q, qd) over tick k, and the push direction n."""
+    arm, dt = m.arm, m.dt
+    x_d, v_d = (np.array(v) for v in m.path(k * dt))
+    F = np.array(fb.f) if render else np.zeros(2)    # direct: the hand feels -F_m = F_env
+    g = F + 1.0 * np.array(fb.jhat)
+    n = g / np.linalg.norm(g)
+    J0 = np.array(arm.terms(st_.q, st_.qd).J)
+    tau_m = J0.T @ F
+    lam_sd = m.force(k * dt)
+    lam_r = lam_sd * min(1.0, k * dt / m.ramp)
+    fpush = (lam_r + (0.0 if m.kh else m.ki * st_.int_f)) if render else 0.0
+    bh, kh = (m.bh, m.kh) if render else (0.0, 0.0)
+    Q = np.eye(2) - np.outer(n, n)
+    Kp, Kv, Ki = (np.diag(v) for v in (m.Kp, m.Kv, m.Ki))
+    eps2 = m.sigma_min2
+
+    def acc(s, q, qd):
+        T = arm.terms(tuple(q), tuple(qd))
+        H, N, x, J = (np.array(v) for v in (T.H, T.N, T.x, T.J))
+        dx = x - x_d - v_d * s
+        s2 = np.linalg.svd(J, compute_uv=False)[-1] ** 2
+        P = (np.linalg.inv(J) if s2 >= eps2 else
+             np.linalg.solve(J.T @ J + (1.0 - s2 / eps2) * eps2 * np.eye(2), J.T))
+        r = Kp @ P @ Q @ dx + Kv @ P @ Q @ (J @ qd - v_d) + Ki @ np.array(st_.int_e)
+        F_hand = Q @ P.T @ r + (fpush + bh * n @ J @ qd + kh * n @ dx) * n
+        return np.linalg.solve(H, tau_m - J.T @ F_hand - N)
+    return acc, n
+
+
+@pytest.mark.parametrize("case", ["regular", "substeps", "impedance", "no render", "singular"])
+def test_scheme_master_step_is_rk4_of_its_laws(case):
+    """One step of SchemeMaster (its stages in one loop, the plain-float terms written out)
+    equals RK4 of the device and operator laws written with matrices, in the regular
+    region and near the singularity (damped least squares)."""
+    from common.schema import SchemeFeedback
+    from master_proc.schemes import SchemeMaster
+    kw = {"impedance": dict(operator="impedance")}.get(case, {})
+    sc = _direct(**kw)
+    if case == "substeps":
+        sc = config.replace(sc, master=msgspec.structs.replace(sc.master, kind="physical",
+                                                               device_substeps=3))
+    m = SchemeMaster.from_scenario(sc)
+    s0 = m.initial((0.0, 0.0), (0.5, 0.3))
+    q = (0.2, 0.25) if case == "singular" else s0.q
+    s0 = s0._replace(q=q, qd=(0.3, -0.4), int_e=(0.01, -0.02), int_f=0.5)
+    fb = SchemeFeedback(12.0, (1.0, -15.0), (0.1, -0.99), (0.5, 0.3), (0.0, 0.0))
+    render = case != "no render"
+    k = 700
+    new, _ = m.step(s0, fb, k, render=render)
+    acc, _ = _operator_acc(m, fb, s0, k, render)
+    x = _rk4(acc, np.array(s0.q + s0.qd), m.dt, m.substeps)
+    np.testing.assert_allclose(new.q + new.qd, x, rtol=1e-9, atol=1e-12)
+    if case == "singular":              # the damped inverse was in use
+        _, _, J00, J01, J10, J11 = m.arm.fkj2(*q)
+        assert np.linalg.svd(np.array([[J00, J01], [J10, J11]]), compute_uv=False)[-1] ** 2 < m.sigma_min2
 
 
 def test_push_blend_is_the_masters():
