@@ -1,5 +1,6 @@
 """The linearised model of direct force reflection (harness/stability.py, docs/schemes.md):
-the loop assembly against hand-computed matrices, its RK4 against the code's, each block
+the loop assembly against hand-computed matrices, its RK4 map and the scheme master's step
+against RK4 (the latter of the master's laws written with matrices), each block
 against the code it linearises (differences of two runs of the real laws with a small
 perturbation), the spectral radius at a known-stable and a known-unstable delay, and the
 model's verdicts against short in-process reference runs."""
