@@ -25,6 +25,7 @@ a 1 kHz step needs with one set of sines and cosines.
 from __future__ import annotations
 
 import math
+from math import cos, sin
 from typing import NamedTuple
 
 from .linalg import Mat, Vec
@@ -258,6 +259,142 @@ class PlanarArm:
               -sum([li * s_ * w * w for li, s_, w in zip(ll, sn, thd)]))
         return ArmTerms(H, N, x, (tuple(jx), tuple(jy)), jd)
 
+
+    # ---------------------------------------------------------------- n-joint path (floats)
+    def kinf(self, q):
+        """(x, y, Jx, Jy): the tip position and the two rows of J(q) as lists of Python
+        floats, from one set of sines and cosines (``fk`` and ``jacobian``, the same values):
+        the planar n-joint cores' kinematics (``common.ik.RedundantIKF``)."""
+        return self._kin3(q) if self.n == 3 else self._kinn(q)
+
+    def _kinn(self, q):
+        lc, ls, s = [], [], 0.0
+        for qi, li in zip(q, self.l):
+            s += qi
+            lc.append(li * cos(s))
+            ls.append(li * sin(s))
+        jx, jy = lc[:], lc[:]
+        sx = sy = 0.0
+        for a in range(self.n - 1, -1, -1):
+            sx -= ls[a]
+            sy += lc[a]
+            jx[a] = sx
+            jy[a] = sy
+        return sum(lc), sum(ls), jx, jy
+
+    def _kin3(self, q):
+        """``kinf`` for three links written out (the same operations as ``_kinn``)."""
+        l0, l1, l2 = self.l
+        a = q[0]
+        b = a + q[1]
+        c = b + q[2]
+        x0, x1, x2 = l0 * cos(a), l1 * cos(b), l2 * cos(c)
+        y0, y1, y2 = l0 * sin(a), l1 * sin(b), l2 * sin(c)
+        jx2 = -y2
+        jx1 = jx2 - y1
+        jy1 = x2 + x1
+        return x0 + x1 + x2, y0 + y1 + y2, [jx1 - y0, jx1, jx2], [jy1 + x0, jy1, x2]
+
+    def dynf(self, q, qd, jdq: bool = True):
+        """(H, N, x, y, Jx, Jy, ax, ay) at (q, qd) on Python floats: H as a list of rows,
+        N = C qd + D qd + g, the tip position, the rows of J and (ax, ay) = Jdot qd (0.0
+        without ``jdq``); the planar n-joint cores' dynamics.  The formulas of ``terms``
+        written as suffix sums over the links with the diagonal cos(0) = 1 exact: with
+        c_ab = M_ab cos(th_a - th_b), s_ab = M_ab sin(th_a - th_b),
+
+            R_ak = sum_{b >= k} c_ab,   H_jk = sum_{a >= j} R_ak,
+            N_j  = sum_{a >= j} (sum_b s_ab thd_b^2 + g0 G_a cos th_a) + d_j qd_j."""
+        return self._dyn3(q, qd, jdq) if self.n == 3 else self._dynn(q, qd, jdq)
+
+    def _dynn(self, q, qd, jdq: bool):
+        n, M, l = self.n, self._M, self.l
+        rn = range(n)
+        cs, sn, w2, s, sd = [], [], [], 0.0, 0.0
+        for qi, vi in zip(q, qd):
+            s += qi
+            sd += vi
+            cs.append(cos(s))
+            sn.append(sin(s))
+            w2.append(sd * sd)
+        C = [list(Mr) for Mr in M]         # C[a][b] = M_ab cos(th_a - th_b), C[a][a] = M_aa
+        ca = [self.g0 * G * c for G, c in zip(self._G, cs)]
+        for a in rn:
+            Ca, Ma, c_a, s_a = C[a], M[a], cs[a], sn[a]
+            for b in range(a + 1, n):
+                c_b, s_b = cs[b], sn[b]
+                Ca[b] = C[b][a] = Ma[b] * (c_a * c_b + s_a * s_b)
+                k = Ma[b] * (s_a * c_b - c_a * s_b)          # M_ab sin(th_a - th_b)
+                ca[a] += k * w2[b]
+                ca[b] -= k * w2[a]
+        for Ca in C:                       # row suffix sums R_ak
+            for b in range(n - 2, -1, -1):
+                Ca[b] += Ca[b + 1]
+        for a in range(n - 2, -1, -1):     # column suffix sums: H_jk
+            Ca, Cn = C[a], C[a + 1]
+            for b in rn:
+                Ca[b] += Cn[b]
+            ca[a] += ca[a + 1]
+        N = [c + di * vi for c, di, vi in zip(ca, self.d, qd)]
+        lc = [li * c for li, c in zip(l, cs)]
+        ls = [li * s_ for li, s_ in zip(l, sn)]
+        jx, jy = lc[:], lc[:]
+        sx = sy = 0.0
+        for a in range(n - 1, -1, -1):
+            sx -= ls[a]
+            sy += lc[a]
+            jx[a] = sx
+            jy[a] = sy
+        ax = ay = 0.0
+        if jdq:
+            for c, s_, w in zip(lc, ls, w2):
+                ax -= c * w
+                ay -= s_ * w
+        return C, N, sum(lc), sum(ls), jx, jy, ax, ay
+
+    def _dyn3(self, q, qd, jdq: bool):
+        """``dynf`` for three links written out: the same operations in the same order as
+        ``_dynn`` (tests/test_arms.py checks them equal bit for bit), without the loops'
+        and lists' cost."""
+        (M00, M01, M02), (_, M11, M12), (_, _, M22) = self._M
+        l0, l1, l2 = self.l
+        g = self.g0
+        G0, G1, G2 = self._G
+        v0, v1, v2 = qd
+        a = q[0]
+        b = a + q[1]
+        c = b + q[2]
+        wa = v0
+        wb = wa + v1
+        wc = wb + v2
+        wa, wb, wc = wa * wa, wb * wb, wc * wc
+        ca, sa, cb, sb, cc, sc = cos(a), sin(a), cos(b), sin(b), cos(c), sin(c)
+        c01 = M01 * (ca * cb + sa * sb)          # M_ab cos(th_a - th_b)
+        k01 = M01 * (sa * cb - ca * sb)          # M_ab sin(th_a - th_b)
+        c02 = M02 * (ca * cc + sa * sc)
+        k02 = M02 * (sa * cc - ca * sc)
+        c12 = M12 * (cb * cc + sb * sc)
+        k12 = M12 * (sb * cc - cb * sc)
+        n0 = g * G0 * ca + k01 * wb + k02 * wc
+        n1 = g * G1 * cb - k01 * wa + k12 * wc
+        n2 = g * G2 * cc - k02 * wa - k12 * wb
+        n1 += n2
+        n0 += n1
+        r2 = c12 + M22                           # H_2k = R_2k; H_1k = R_1k + H_2k; ...
+        H2 = [c02 + r2, r2, M22]
+        H1 = [c01 + (M11 + c12) + H2[0], M11 + c12 + r2, c12 + M22]
+        H0 = [M00 + (c01 + c02) + H1[0], c01 + c02 + H1[1], c02 + H1[2]]
+        d0, d1, d2 = self.d
+        x0, x1, x2 = l0 * ca, l1 * cb, l2 * cc
+        y0, y1, y2 = l0 * sa, l1 * sb, l2 * sc
+        jx2 = -y2
+        jx1 = jx2 - y1
+        jy1 = x2 + x1
+        ax = ay = 0.0
+        if jdq:
+            ax = -(x0 * wa) - x1 * wb - x2 * wc
+            ay = -(y0 * wa) - y1 * wb - y2 * wc
+        return ([H0, H1, H2], [n0 + d0 * v0, n1 + d1 * v1, n2 + d2 * v2], x0 + x1 + x2,
+                y0 + y1 + y2, [jx1 - y0, jx1, jx2], [jy1 + x0, jy1, x2], ax, ay)
 
     # ---------------------------------------------------------------- n-joint path (numpy)
     def dyn(self, q, qd, jdq: bool = True):

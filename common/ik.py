@@ -14,6 +14,8 @@ solution nearest the seed).  This is the redundancy resolution of the n-joint sc
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .linalg import spd_solve
@@ -70,7 +72,7 @@ class RedundantIK:
         q = self.q_rest
         for _ in range(iterations):
             qn = self.solve(x, q)
-            if float(np.max(np.abs(qn - q))) < 1e-13:
+            if float(np.max(np.abs(np.subtract(qn, q)))) < 1e-13:
                 return qn
             q = qn
         return q
@@ -82,3 +84,64 @@ class RedundantIK:
         if J is None:
             J = self.arm.fkj(q)[1]
         return self._pinv_times(J, np.asarray(xd, dtype=float))
+
+
+class RedundantIKF(RedundantIK):
+    """``RedundantIK`` for planar arms of any number of links on Python floats (the
+    arm's ``kinf``: x, y and the rows of J as lists): the same steps, the 2 x 2 solve of
+    J^+ in closed form.  ``solve`` and ``velocity`` return tuples; ``last_J`` is the
+    pair of rows (Jx, Jy)."""
+
+    def __init__(self, arm, q_rest, null_space_gain: float = 0.002, damping: float = 1e-6,
+                 tol_m: float = 1e-12, max_iter: int = 20):
+        super().__init__(arm, q_rest, null_space_gain, damping, tol_m, max_iter)
+        self.q_rest = tuple(self.q_rest.tolist())
+
+    def _pinv_f(self, jx, jy, v0: float, v1: float) -> list[float]:
+        """J^+ v = J^T (J J^T + mu^2 I)^-1 v for the rows (jx, jy) of J."""
+        a00 = a01 = a11 = 0.0
+        for p, r in zip(jx, jy):
+            a00 += p * p
+            a01 += p * r
+            a11 += r * r
+        a00 += self.mu2
+        a11 += self.mu2
+        det = a00 * a11 - a01 * a01
+        y0 = (a11 * v0 - a01 * v1) / det
+        y1 = (a00 * v1 - a01 * v0) / det
+        return [p * y0 + r * y1 for p, r in zip(jx, jy)]
+
+    def _solved(self, q, xq, J):
+        self._key, self._xq, self.last_J = q, xq, J
+        return q
+
+    def solve(self, x, seed):
+        x0, x1 = x
+        q = tuple(seed)
+        kin, tol2 = self.arm.kinf, self.tol * self.tol
+        if q == self._key:
+            (xq, yq), (jx, jy) = self._xq, self.last_J
+        else:
+            xq, yq, jx, jy = kin(q)
+        if self.k0:     # the null-space step and the first Newton step in one solve
+            k0 = self.k0
+            d = [k0 * (r - qi) for r, qi in zip(self.q_rest, q)]
+            p = self._pinv_f(jx, jy, (x0 - xq) - sum([a * b for a, b in zip(jx, d)]),
+                             (x1 - yq) - sum([a * b for a, b in zip(jy, d)]))
+            q = tuple([qi + di + pi for qi, di, pi in zip(q, d, p)])
+            xq, yq, jx, jy = kin(q)
+        for _ in range(self.max_iter):
+            e0, e1 = x0 - xq, x1 - yq
+            if e0 * e0 + e1 * e1 <= tol2:
+                return self._solved(q, (xq, yq), (jx, jy))
+            q = tuple([qi + pi for qi, pi in zip(q, self._pinv_f(jx, jy, e0, e1))])
+            xq, yq, jx, jy = kin(q)
+        e0, e1 = x0 - xq, x1 - yq
+        if e0 * e0 + e1 * e1 <= (1e3 * self.tol) ** 2:
+            return self._solved(q, (xq, yq), (jx, jy))
+        raise ValueError(f"no inverse kinematics for the tip at ({x0:.4f}, {x1:.4f}) m "
+                         f"(residual {math.hypot(e0, e1):.3g} m)")
+
+    def velocity(self, q, xd, J=None):
+        jx, jy = J if J is not None else self.arm.kinf(q)[2:]
+        return tuple(self._pinv_f(jx, jy, xd[0], xd[1]))

@@ -56,6 +56,76 @@ def norm(x: Vec) -> float:
 
 
 
+def cho_factor(a) -> list[list[float]]:
+    """The lower Cholesky factor L (a = L L^T) of a small symmetric positive definite
+    matrix of Python floats, as a list of rows; reads the lower triangle of ``a``.  With
+    ``cho_solve``: the planar n-joint cores' solves (two right-hand sides on one factor in
+    the plant's stages), without numpy's per-call cost.  3 x 3 is written out (the same
+    operations as the loops of ``_cho_factor_n``)."""
+    if len(a) != 3:
+        return _cho_factor_n(a)
+    (a00, _, _), (a10, a11, _), (a20, a21, a22) = a
+    if a00 > 0.0:
+        L00 = math.sqrt(a00)
+        L10, L20 = a10 / L00, a20 / L00
+        s1 = a11 - L10 * L10
+        if s1 > 0.0:
+            L11 = math.sqrt(s1)
+            L21 = (a21 - L20 * L10) / L11
+            s2 = a22 - L20 * L20 - L21 * L21
+            if s2 > 0.0:
+                return [[L00, 0.0, 0.0], [L10, L11, 0.0], [L20, L21, math.sqrt(s2)]]
+    raise ZeroDivisionError("matrix not positive definite")
+
+
+def _cho_factor_n(a):
+    n = len(a)
+    L = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        Lj, aj = L[j], a[j]
+        for i in range(j + 1):
+            Li = L[i]
+            s = aj[i]
+            for k in range(i):
+                s -= Lj[k] * Li[k]
+            if i < j:
+                Lj[i] = s / Li[i]
+            elif s > 0.0:
+                Lj[j] = math.sqrt(s)
+            else:
+                raise ZeroDivisionError("matrix not positive definite")
+    return L
+
+
+def cho_solve(L, b) -> list[float]:
+    """x with L L^T x = b, ``L`` from ``cho_factor`` (3 x 3 written out as ``_cho_solve_n``)."""
+    if len(b) != 3:
+        return _cho_solve_n(L, b)
+    (L00, _, _), (L10, L11, _), (L20, L21, L22) = L
+    y0 = b[0] / L00
+    y1 = (b[1] - L10 * y0) / L11
+    x2 = (b[2] - L20 * y0 - L21 * y1) / L22 / L22
+    x1 = (y1 - L21 * x2) / L11
+    return [(y0 - L10 * x1 - L20 * x2) / L00, x1, x2]
+
+
+def _cho_solve_n(L, b):
+    n = len(b)
+    y = list(b)
+    for i in range(n):
+        Li = L[i]
+        s = y[i]
+        for k in range(i):
+            s -= Li[k] * y[k]
+        y[i] = s / Li[i]
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k][i] * y[k]
+        y[i] = s / L[i][i]
+    return y
+
+
 # ---------------------------------------------------------------- n-joint path (numpy)
 def spd_solve(a, b):
     """Solve ``a x = b`` for a small symmetric positive definite numpy matrix (Cholesky,

@@ -235,6 +235,9 @@ class IdealMasterN(IdealMaster):
 
     @classmethod
     def from_scenario(cls, sc):
+        """The master of an n-joint scenario (``IdealMasterF`` for a planar arm)."""
+        if cls is IdealMasterN and sc.arm.kind == "planar":
+            cls = IdealMasterF
         h, m = sc.human, sc.master
         return cls(sc.arm.build(), h.K_ph, h.K_vh, h.K_ih, h.k_Fh, h.k_Fih, m.k_Fv, m.k_Fiv,
                    m.eta_per_s, make_path(h.path), DesiredForce(h.force), sc.run.period_s,
@@ -252,17 +255,21 @@ class IdealMasterN(IdealMaster):
         self._out = (st.q.tobytes(), x, J)       # the next step starts from this state
         return MasterCommand(tuple(x.tolist()), tuple((J @ st.qd).tolist()), self.force(k * self.dt))
 
-    def step(self, st, fb: SlaveFeedback, k: int, render: bool = True):
-        arm, dt = self.arm, self.dt
-        t = k * dt
+    def _intent(self, st, k: int):
+        """The human's desired x_d, lambda_sd, q_d = IK(x_d) (seeded with the last q_d,
+        which is kept when the IK fails) and qd_d = J(q_d)^+ xd_d at tick k (34)-(36)."""
+        t = k * self.dt
         x_d, xd_d = self.path(t)
-        lam_sd = self.force(t)
         try:
             q_d = self.ik.solve(x_d, st.q_d)
             Jd = self.ik.last_J
         except ValueError:
             q_d, Jd = st.q_d, None
-        qd_d = self.ik.velocity(q_d, xd_d, Jd)
+        return x_d, self.force(t), q_d, self.ik.velocity(q_d, xd_d, Jd)
+
+    def step(self, st, fb: SlaveFeedback, k: int, render: bool = True):
+        arm, dt = self.arm, self.dt
+        x_d, lam_sd, q_d, qd_d = self._intent(st, k)
         lam_hat = fb.lambda_hat
         jhat = np.asarray(fb.jhat, dtype=float)
         lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
@@ -298,4 +305,88 @@ class IdealMasterN(IdealMaster):
         diag = tuple(list(x_d) + q_d.tolist() + st.q.tolist() + xm.tolist()
                      + [lam_sd, lam_v, st.dF_vd, st.dF_vs] + st.x_sa.tolist() + [phi_v]
                      + tau_h.tolist() + [lam_hat] + jhat.tolist() + xs.tolist())
+        return new, diag
+
+
+def tangent_normal_velocity_f(jv, jj: float, Kv, r, v_n: float) -> list[float]:
+    """``tangent_normal_velocity`` on sequences of Python floats."""
+    jr = sum([a * b for a, b in zip(jv, r)])
+    cy = (v_n - jr) / jj
+    yk = [(ri + ji * cy) / k for ri, ji, k in zip(r, jv, Kv)]
+    jk = [ji / k for ji, k in zip(jv, Kv)]
+    c = (v_n - sum([a * b for a, b in zip(jv, yk)])) / sum([a * b for a, b in zip(jv, jk)])
+    return [a + b * c for a, b in zip(yk, jk)]
+
+
+class IdealMasterF(IdealMasterN):
+    """``IdealMasterN`` for planar arms of any number of links on Python floats (the
+    arm's ``kinf``, ``common.ik.RedundantIKF``, ``tangent_normal_velocity_f``; the state
+    ``MasterStateN`` of tuples)."""
+
+    def __init__(self, arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force,
+                 dt: float, q_rest, null_space_gain: float = 0.002):
+        from common.ik import RedundantIKF
+        super().__init__(arm, K_ph, K_vh, K_ih, k_Fh, k_Fih, k_Fv, k_Fiv, eta, path, force, dt,
+                         q_rest, null_space_gain)
+        self.Kp, self.Kv, self.Ki = (tuple(float(x) for x in v) for v in (K_ph, K_vh, K_ih))
+        self.ik = RedundantIKF(arm, q_rest, null_space_gain)
+        self._out = (None, None)         # (q, kinf(q)) of the last output
+
+    def initial(self, q0, x_s0) -> MasterStateN:
+        q0 = tuple(float(v) for v in q0)
+        z = (0.0,) * self.n
+        return MasterStateN(q0, z, z, 0.0, 0.0, tuple(x_s0), q0)
+
+    def output(self, st, k: int) -> MasterCommand:
+        x, y, jx, jy = kin = self.arm.kinf(st.q)
+        self._out = (st.q, kin)                  # the next step starts from this state
+        qd = st.qd
+        return MasterCommand((x, y), (sum([a * b for a, b in zip(jx, qd)]),
+                                      sum([a * b for a, b in zip(jy, qd)])), self.force(k * self.dt))
+
+    def step(self, st, fb: SlaveFeedback, k: int, render: bool = True):
+        arm, dt = self.arm, self.dt
+        x_d, lam_sd, q_d, qd_d = self._intent(st, k)
+        lam_hat = fb.lambda_hat
+        j0, j1 = jhat = tuple(fb.jhat)
+        lam_v = (self.kFv * lam_hat + self.kFh * lam_sd - self.kFiv * st.dF_vs
+                 - self.kFih * st.dF_vd) / (self.kFv + self.kFh) if render else 0.0
+        q = st.q
+        key, kin = self._out
+        xm, ym, jx, jy = kin if key == q else arm.kinf(q)
+        jv = [j0 * p + j1 * r for p, r in zip(jx, jy)]                      # Jhat_v
+        jj = sum([v * v for v in jv])
+        e = [a - b for a, b in zip(q, q_d)]
+        pe = [a * b for a, b in zip(self.Kp, e)]
+        ie = [a * b for a, b in zip(self.Ki, st.int_e)]
+        r = [kv * v - p - i for kv, v, p, i in zip(self.Kv, qd_d, pe, ie)]
+        xs = tuple(fb.x_s)
+        sa0, sa1 = st.x_sa
+        dx0, dx1 = xs[0] - sa0, xs[1] - sa1
+        if render:
+            v_n = self.eta * (j0 * dx0 + j1 * dx1)                             # Jhat xd_sa
+            u = tangent_normal_velocity_f(jv, jj, self.Kv, r, v_n)
+        else:
+            u = [a / b for a, b in zip(r, self.Kv)]
+        qn = [a + dt * b for a, b in zip(q, u)]
+        fa = self.fa
+        san0, san1 = sa0 + fa * dx0, sa1 + fa * dx1
+        if render:                                                        # pin to the virtual surface
+            xn, yn, kx, ky = arm.kinf(qn)
+            g = [j0 * p + j1 * r_ for p, r_ in zip(kx, ky)]
+            c = (j0 * (xn - san0) + j1 * (yn - san1)) / sum([v * v for v in g])
+            qn = [a - b * c for a, b in zip(qn, g)]
+        qn = tuple(qn)
+        phi_v = j0 * (xm - sa0) + j1 * (ym - sa1)                        # (26)
+        h = [p + kv * (a - b) + i for p, kv, a, b, i in zip(pe, self.Kv, u, qd_d, ie)]   # (34)
+        fh = self.kFh * (lam_v - lam_sd) + self.kFih * st.dF_vd
+        c = sum([a * b for a, b in zip(jv, h)]) / jj
+        tau_h = tuple([a - b * c + b * fh for a, b in zip(h, jv)])
+        gdt = dt if render else 0.0
+        new = MasterStateN(qn, tuple([(a - b) / dt for a, b in zip(qn, q)]),
+                           tuple([a + dt * b for a, b in zip(st.int_e, e)]),
+                           st.dF_vd + gdt * (lam_v - lam_sd), st.dF_vs + gdt * (lam_v - lam_hat),
+                           (san0, san1), q_d)
+        diag = (tuple(x_d) + q_d + q + (xm, ym, lam_sd, lam_v, st.dF_vd, st.dF_vs, sa0, sa1, phi_v)
+                + tau_h + (lam_hat,) + jhat + xs)
         return new, diag

@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.linalg import Vec, spd_solve
+from common.linalg import Vec, cho_factor, cho_solve, spd_solve
 
 
 # drift of the constraint beyond which the state is projected back (checked at the start of
@@ -290,20 +290,9 @@ class ContactPlantN(ContactPlant):
         h = self.h
         h2, h6 = 0.5 * h, h / 6.0
         for i in range(self.m):
-            if contact:
-                a, lam, ev = acc(q, v, tau, True)
-                if i == 0:
-                    ev0 = ev
-                if self.project and (abs(ev[1]) > PROJECT_TOL_M or abs(ev[3]) > PROJECT_TOL_M_S):
-                    q, v = self._project_n(q, v, 1)
-                    a, lam, ev = acc(q, v, tau, True)
-                if lam < -self.release:
-                    contact, lam = False, 0.0
-                    a, _, _ = acc(q, v, tau, False)
-                if i == 0:
-                    lam_start = lam
-            else:
-                a, _, _ = acc(q, v, tau, False)
+            q, v, a, lam, ev, contact = self._first_stage(acc, self._project_n, q, v, tau, contact)
+            if i == 0:
+                lam_start, ev0 = lam, ev
             u = v + h2 * a                  # the stages' velocities, each computed once
             b, _, _ = acc(q + h2 * v, u, tau, contact)
             w = v + h2 * b
@@ -324,6 +313,22 @@ class ContactPlantN(ContactPlant):
                       + [lam_start, phi0, 1.0 if st.contact else 0.0] + g0.tolist())
         return PlantState(q, v, contact), truth
 
+    def _first_stage(self, acc, project, q, v, tau, contact):
+        """The first RK4 stage of a substep: in contact, the state projected back onto the
+        constraint when it has drifted, and the release when lambda would pull.  Returns
+        (q, v, qdd, lambda, the surface at the substep's start or None, contact)."""
+        if not contact:
+            return q, v, acc(q, v, tau, False)[0], 0.0, None, False
+        a, lam, ev = acc(q, v, tau, True)
+        ev_start = ev                     # (x, phi, grad, phid)
+        if self.project and (abs(ev[1]) > PROJECT_TOL_M or abs(ev[3]) > PROJECT_TOL_M_S):
+            q, v = project(q, v, 1)
+            a, lam, ev = acc(q, v, tau, True)
+        if lam < -self.release:
+            contact, lam = False, 0.0
+            a, _, _ = acc(q, v, tau, False)
+        return q, v, a, lam, ev_start, contact
+
     def truth_columns(self) -> list[str]:
         n, m = self.n, range(self.dim)
         return ([f"q_s_rad_{i}" for i in range(n)] + [f"qd_s_rad_s_{i}" for i in range(n)]
@@ -342,3 +347,153 @@ class ContactPlantN(ContactPlant):
         jphi = self.surf.evaln(x)[1] @ J
         w = spd_solve(H, jphi)
         return q, v - w * (float(jphi @ v) / float(jphi @ w))
+
+
+class ContactPlantF(ContactPlantN):
+    """``ContactPlantN`` for planar arms of any number of links on Python floats: the same
+    model, integrator, projection and contact logic, each stage one ``arm.dynf`` (H, N,
+    x, J, Jdot qd), the surface's 2-D ``eval`` and one Cholesky factor of H for both
+    solves (H^-1 (tau - N) and H^-1 J_phi^T).  For n = 3 this is several times cheaper
+    than numpy's per-call cost on 3-vectors; the results equal ``ContactPlantN``'s to
+    rounding (numpy's dot products are fused multiply-adds)."""
+
+    def __init__(self, arm, surface, dt: float, substeps: int = 2, alpha: float = 0.0,
+                 beta: float = 0.0, project: bool = True, encoder_counts_per_rev: int = 0,
+                 release_threshold: float = 0.0):
+        super().__init__(arm, surface, dt, substeps, alpha, beta, project, encoder_counts_per_rev,
+                         release_threshold)
+        self._sev = surface.eval
+        # the stage (under the name of ContactPlantN's, which `teleop bench compute` times)
+        self._accel_n = self._accel3 if arm.n == 3 else self._accel_f
+
+    def initial(self, q0) -> PlantState:
+        q0 = tuple(float(v) for v in q0)
+        return PlantState(q0, (0.0,) * self.n, abs(self.surf.phi(self.arm.fk(q0))) < 1e-6)
+
+    def measure(self, st: PlantState):
+        if not self.q_lsb:
+            return st.q
+        lsb = self.q_lsb
+        return tuple(round(qi / lsb) * lsb for qi in st.q)
+
+    def _accel_f(self, q, v, tau, contact):
+        """(qdd, lambda, ((x, y), phi, (nx, ny), phid)) at (q, v) under tau."""
+        H, N, x, y, jx, jy, ax, ay = self.arm.dynf(q, v, contact)
+        L = cho_factor(H)
+        a = cho_solve(L, [t - n_ for t, n_ in zip(tau, N)])
+        if not contact:
+            return a, 0.0, None
+        phi, nx, ny, hxx, hxy, hyy = self._sev(x, y)
+        jphi = [nx * p + ny * r for p, r in zip(jx, jy)]          # J_phi = n^T J
+        phid = ja = xd = yd = 0.0
+        for j, p, r, vi, ai in zip(jphi, jx, jy, v, a):
+            phid += j * vi
+            ja += j * ai
+            xd += p * vi
+            yd += r * vi
+        drift = nx * ax + ny * ay + self.a2 * phid + self.b2 * phi   # n^T Jdot qd + Baumgarte
+        if not self._flat:                                          # xd^T Hess(phi) xd
+            drift += hxx * xd * xd + 2.0 * hxy * xd * yd + hyy * yd * yd
+        w = cho_solve(L, jphi)
+        lam = -(ja + drift) / sum([j * wi for j, wi in zip(jphi, w)])
+        return [ai + wi * lam for ai, wi in zip(a, w)], lam, ((x, y), phi, (nx, ny), phid)
+
+    def _accel3(self, q, v, tau, contact):
+        """``_accel_f`` for three links written out (the same operations in the same order;
+        tests/test_arms.py checks them equal bit for bit)."""
+        (H0, H1, H2), (N0, N1, N2), x, y, (p0, p1, p2), (r0, r1, r2), ax, ay = self.arm._dyn3(q, v, contact)
+        _, _, a22 = H2
+        _, a11, a21 = H1
+        a00, a10, a20 = H0[0], H1[0], H2[0]
+        if not (a00 > 0.0):
+            raise ZeroDivisionError("matrix not positive definite")
+        L00 = math.sqrt(a00)                                  # linalg.cho_factor
+        L10, L20 = a10 / L00, a20 / L00
+        s1 = a11 - L10 * L10
+        if not (s1 > 0.0):
+            raise ZeroDivisionError("matrix not positive definite")
+        L11 = math.sqrt(s1)
+        L21 = (a21 - L20 * L10) / L11
+        s2 = a22 - L20 * L20 - L21 * L21
+        if not (s2 > 0.0):
+            raise ZeroDivisionError("matrix not positive definite")
+        L22 = math.sqrt(s2)
+        t0, t1, t2 = tau                                      # linalg.cho_solve
+        y0 = (t0 - N0) / L00
+        y1 = ((t1 - N1) - L10 * y0) / L11
+        b2 = ((t2 - N2) - L20 * y0 - L21 * y1) / L22 / L22
+        b1 = (y1 - L21 * b2) / L11
+        b0 = (y0 - L10 * b1 - L20 * b2) / L00
+        if not contact:
+            return [b0, b1, b2], 0.0, None
+        phi, nx, ny, hxx, hxy, hyy = self._sev(x, y)
+        j0, j1, j2 = nx * p0 + ny * r0, nx * p1 + ny * r1, nx * p2 + ny * r2
+        v0, v1, v2 = v
+        phid = j0 * v0 + j1 * v1 + j2 * v2
+        xd = p0 * v0 + p1 * v1 + p2 * v2
+        yd = r0 * v0 + r1 * v1 + r2 * v2
+        drift = nx * ax + ny * ay + self.a2 * phid + self.b2 * phi
+        if not self._flat:
+            drift += hxx * xd * xd + 2.0 * hxy * xd * yd + hyy * yd * yd
+        y0 = j0 / L00
+        y1 = (j1 - L10 * y0) / L11
+        w2 = (j2 - L20 * y0 - L21 * y1) / L22 / L22
+        w1 = (y1 - L21 * w2) / L11
+        w0 = (y0 - L10 * w1 - L20 * w2) / L00
+        lam = -(j0 * b0 + j1 * b1 + j2 * b2 + drift) / (j0 * w0 + j1 * w1 + j2 * w2)
+        return [b0 + w0 * lam, b1 + w1 * lam, b2 + w2 * lam], lam, ((x, y), phi, (nx, ny), phid)
+
+    def constrained_accel(self, q, qd, tau, contact: bool = True):
+        a, lam, _ = self._accel_n(tuple(q), tuple(qd), tuple(tau), contact)
+        return tuple(a), lam
+
+    def _rk4_f(self, q, v, a, tau, contact):
+        """The rest of one classical RK4 substep from its first stage's qdd ``a`` (the
+        mode fixed over the substep): (q, v) at its end."""
+        acc, h = self._accel_n, self.h
+        h2, h6 = 0.5 * h, h / 6.0
+        u = [vi + h2 * ai for vi, ai in zip(v, a)]          # the stages' velocities
+        b, _, _ = acc([qi + h2 * vi for qi, vi in zip(q, v)], u, tau, contact)
+        w = [vi + h2 * bi for vi, bi in zip(v, b)]
+        c, _, _ = acc([qi + h2 * ui for qi, ui in zip(q, u)], w, tau, contact)
+        z = [vi + h * ci for vi, ci in zip(v, c)]
+        d, _, _ = acc([qi + h * wi for qi, wi in zip(q, w)], z, tau, contact)
+        return (tuple([qi + h6 * (vi + 2.0 * ui + 2.0 * wi + zi)
+                       for qi, vi, ui, wi, zi in zip(q, v, u, w, z)]),
+                tuple([vi + h6 * (ai + 2.0 * bi + 2.0 * ci + di)
+                       for vi, ai, bi, ci, di in zip(v, a, b, c, d)]))
+
+    def step(self, st: PlantState, tau):
+        q, v, contact = st
+        lam_start, ev0 = 0.0, None
+        for i in range(self.m):
+            q, v, a, lam, ev, contact = self._first_stage(self._accel_n, self._project_f, q, v,
+                                                          tau, contact)
+            lam_start, ev0 = (lam, ev) if i == 0 else (lam_start, ev0)
+            q, v = self._rk4_f(q, v, a, tau, contact)
+            if not contact and self.surf.phi(self.arm.fk(q)) < 0.0:
+                q, v = self._project_f(q, v, 3)
+                contact = True
+        if ev0 is None:
+            x0, y0 = self.arm.fk(st.q)
+            phi0, nx, ny = self._sev(x0, y0)[:3]
+        else:
+            (x0, y0), phi0, (nx, ny), _ = ev0
+        truth = st.q + st.qd + (x0, y0, lam_start, phi0, 1.0 if st.contact else 0.0, nx, ny)
+        return PlantState(q, v, contact), truth
+
+    def _project_f(self, q, v, newton: int):
+        """``ContactPlantN._project_n`` on floats."""
+        arm, sev = self.arm, self._sev
+        for _ in range(newton):
+            x, y, jx, jy = arm.kinf(q)
+            phi, nx, ny = sev(x, y)[:3]
+            jphi = [nx * p + ny * r for p, r in zip(jx, jy)]
+            f = phi / sum([j * j for j in jphi])
+            q = tuple([qi - j * f for qi, j in zip(q, jphi)])
+        H, _, x, y, jx, jy, _, _ = arm.dynf(q, v, False)
+        nx, ny = sev(x, y)[1:3]
+        jphi = [nx * p + ny * r for p, r in zip(jx, jy)]
+        w = cho_solve(cho_factor(H), jphi)
+        mu = sum([j * vi for j, vi in zip(jphi, v)]) / sum([j * wi for j, wi in zip(jphi, w)])
+        return q, tuple([vi - wi * mu for vi, wi in zip(v, w)])

@@ -26,9 +26,9 @@ import numpy as np
 from common.linalg import Vec
 from common.schema import MasterCommand, SlaveFeedback
 
-from .estimator import GradientEstimator, GradientEstimatorN
-from .observer import (GPIObserver, GPIObserverN, ObserverState, force_estimate2,
-                       force_estimate_n, observer_columns)
+from .estimator import GradientEstimator, GradientEstimatorF, GradientEstimatorN
+from .observer import (GPIObserver, GPIObserverF, GPIObserverN, ObserverState, force_estimate2,
+                       force_estimate_f, force_estimate_n, observer_columns)
 
 
 class SlaveState(NamedTuple):
@@ -155,6 +155,17 @@ class SlaveControllerN(SlaveController):
         return cls(*_common_args(sc), sc.run.period_s, sc.arm.rest(), c.null_space_gain,
                    c.gravity_compensation)
 
+    def _desired(self, st: SlaveState, cmd: MasterCommand):
+        """(22): (q_sd, IK failures, qd_sd), q_sd = IK(x_m) from the last q_sd (kept, and
+        the failure counted, when the IK fails) and qd_sd = J(q_sd)^+ xd_m."""
+        q_sd, fails, Jsd = st.q_sd, st.ik_failures, None
+        try:
+            q_sd = self.ik.solve(cmd.x_m, q_sd)
+            Jsd = self.ik.last_J
+        except ValueError:
+            fails += 1
+        return q_sd, fails, self.ik.velocity(q_sd, cmd.xd_m, Jsd)
+
     def initial(self, q0, jhat0) -> SlaveState:
         q0 = np.array(q0, dtype=float)
         return SlaveState(self.obs.initial(q0), np.array(jhat0, dtype=float), np.zeros(self.n),
@@ -173,13 +184,7 @@ class SlaveControllerN(SlaveController):
         lam_hat, f = force_estimate_n(J, H, obs.z[0])                      # (18)
         js = st.jhat @ J                                                   # (21)
         jp = js / float(js @ js)
-        q_sd, fails, Jsd = st.q_sd, st.ik_failures, None
-        try:
-            q_sd = self.ik.solve(cmd.x_m, q_sd)                            # (22)
-            Jsd = self.ik.last_J
-        except ValueError:
-            fails += 1
-        qd_sd = self.ik.velocity(q_sd, cmd.xd_m, Jsd)
+        q_sd, fails, qd_sd = self._desired(st, cmd)                        # (22)
         e = q - q_sd
         i = self.Ki * st.int_e
         lam_sd = cmd.lambda_sd
@@ -202,6 +207,58 @@ class SlaveControllerN(SlaveController):
         return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tuple(tl), fb, diag
 
 
+class SlaveControllerF(SlaveControllerN):
+    """``SlaveControllerN`` for planar arms of any number of links on Python floats: the
+    same tick with ``arm.dynf``, ``GPIObserverF``, ``force_estimate_f``,
+    ``GradientEstimatorF`` and ``common.ik.RedundantIKF`` (states and outputs tuples)."""
+
+    def __init__(self, arm, lambdas, gamma, epsilon, K_ps, K_vs, K_is, k_Fis, dt: float,
+                 q_rest, null_space_gain: float = 0.002, gravity_compensation: bool = False):
+        from common.ik import RedundantIKF
+        super().__init__(arm, lambdas, gamma, epsilon, K_ps, K_vs, K_is, k_Fis, dt, q_rest,
+                         null_space_gain, gravity_compensation)
+        self.obs = GPIObserverF(arm, lambdas, dt)
+        self.est = GradientEstimatorF(gamma, epsilon, dt)
+        self.Kp, self.Kv, self.Ki = (tuple(float(x) for x in v) for v in (K_ps, K_vs, K_is))
+        self._mKp = tuple(-k for k in self.Kp)
+        self.ik = RedundantIKF(arm, q_rest, null_space_gain)
+
+    def initial(self, q0, jhat0) -> SlaveState:
+        q0 = tuple(float(v) for v in q0)
+        return SlaveState(self.obs.initial(q0), tuple(jhat0), (0.0,) * self.n, 0.0, q0, 0)
+
+    def step(self, st: SlaveState, q, cmd: MasterCommand):
+        """One tick; returns (state', tau, feedback, diagnostics row)."""
+        dt = self.dt
+        obs = st.obs
+        w = obs.q2hat
+        H, N, xs, ys, jx, jy, _, _ = self.arm.dynf(q, w, False)
+        lam_hat, f = force_estimate_f(jx, jy, H, obs.z[0])                   # (18)
+        j0, j1 = st.jhat
+        js = [j0 * p + j1 * r for p, r in zip(jx, jy)]                       # (21)
+        jj = sum([v * v for v in js])
+        q_sd, fails, qd_sd = self._desired(st, cmd)                          # (22)
+        e = [a - b for a, b in zip(q, q_sd)]
+        i = [k * v for k, v in zip(self.Ki, st.int_e)]
+        ji = sum([a * b for a, b in zip(js, i)])
+        lam_sd = cmd.lambda_sd
+        fterm = self.kF * st.dFbar
+        tau = tuple([mkp * ei - kv * (wi - vi) - (ii - (s / jj) * ji) - s * lam_sd + (s / jj) * fterm
+                     for mkp, ei, kv, wi, vi, ii, s in zip(self._mKp, e, self.Kv, w, qd_sd, i, js)])  # (23)
+        if self.gcomp:
+            tau = tuple([t + g for t, g in zip(tau, self.arm.gravity(q))])
+        int_e = tuple([a + dt * b for a, b in zip(st.int_e, e)])
+        dFbar = st.dFbar + dt * (lam_hat - lam_sd)                          # (24)-(25)
+        jhat = self.est.step(st.jhat, f, lam_hat)                           # (19)
+        obs_new = self.obs.step(obs, q, tau, H, N)                          # (13)-(17)
+        xd_s = (sum([a * b for a, b in zip(jx, w)]), sum([a * b for a, b in zip(jy, w)]))
+        fb = SlaveFeedback(lam_hat, st.jhat, (xs, ys), xd_s)
+        diag = (tuple(q) + obs.qhat + w + sum(obs.z, ()) + (lam_hat,) + f + st.jhat + tau
+                + tuple(q_sd) + tuple(e) + (st.dFbar,) + tuple(cmd.x_m) + tuple(cmd.xd_m)
+                + (lam_sd, float(fails)))
+        return SlaveState(obs_new, jhat, int_e, dFbar, q_sd, fails), tau, fb, diag
+
+
 def _common_args(sc):
     """(arm, lambdas, gamma, epsilon, K_ps, K_vs, K_is, k_Fis) of a scenario."""
     s = sc.slave
@@ -211,7 +268,10 @@ def _common_args(sc):
 
 
 def make_slave_controller(sc):
-    """The slave controller of a scenario: the 2-link fast path for the paper arm."""
+    """The slave controller of a scenario: the 2-link fast path for the paper arm, the
+    float path for other planar arms, numpy for URDF arms."""
     if sc.is_paper_arm:
         return SlaveController.from_scenario(sc)
+    if sc.arm.kind == "planar":
+        return SlaveControllerF.from_scenario(sc)
     return SlaveControllerN.from_scenario(sc)

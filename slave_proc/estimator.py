@@ -56,3 +56,21 @@ class GradientEstimatorN:
             return u if ca > 0.0 else jhat
         a1 = 2.0 * math.atan(math.tan(0.5 * math.atan2(sa, ca)) * math.exp(-c * self.dt))
         return math.cos(a1) * u + (math.sin(a1) / sa) * perp
+
+
+class GradientEstimatorF(GradientEstimatorN):
+    """``GradientEstimatorN`` on tuples of Python floats (the planar n-joint slave)."""
+
+    def step(self, jhat, f, lam_hat: float):
+        if lam_hat <= 0.0:
+            return jhat
+        c = self.gamma * lam_hat / (lam_hat + self.eps)
+        u = [fi / lam_hat for fi in f]
+        ca = sum([a * b for a, b in zip(u, jhat)])
+        perp = [j - ca * ui for j, ui in zip(jhat, u)]
+        sa = math.sqrt(sum([p * p for p in perp]))
+        if sa == 0.0:
+            return tuple(u) if ca > 0.0 else jhat
+        a1 = 2.0 * math.atan(math.tan(0.5 * math.atan2(sa, ca)) * math.exp(-c * self.dt))
+        c1, s1 = math.cos(a1), math.sin(a1) / sa
+        return tuple([c1 * ui + s1 * p for ui, p in zip(u, perp)])

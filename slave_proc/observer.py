@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.linalg import Vec, solve, spd_solve
+from common.linalg import Vec, cho_factor, cho_solve, solve, spd_solve
 
 
 class ObserverState(NamedTuple):
@@ -114,6 +114,51 @@ class GPIObserverN:
         znew = [z[i] + dt * (z[i + 1] + lam[p - 1 - i] * e) for i in range(p - 1)]   # (15)-(16)
         znew.append(z[p - 1] + dt * lam[0] * e)                              # (17)
         return ObserverState(qhat, q2hat, tuple(znew))
+
+
+class GPIObserverF(GPIObserverN):
+    """``GPIObserverN`` for the planar n-joint arms on Python floats (state of tuples;
+    ``H`` and ``N`` as ``arm.dynf`` gives them; H^-1 (tau - N) by ``linalg.cho_solve``)."""
+
+    def initial(self, q0) -> ObserverState:
+        n = len(q0)
+        return ObserverState(tuple(float(v) for v in q0), (0.0,) * n,
+                             tuple((0.0,) * n for _ in range(self.p)))
+
+    def step(self, st: ObserverState, q, tau, H=None, N=None) -> ObserverState:
+        if H is None:
+            H, N = self.arm.dynf(q, st.q2hat, False)[:2]
+        dt, lam, p = self.dt, self.lam, self.p
+        acc = cho_solve(cho_factor(H), [t - n_ for t, n_ in zip(tau, N)])      # H^-1 (tau - N)
+        e = [a - b for a, b in zip(q, st.qhat)]
+        lq, lw = lam[p + 1], lam[p]
+        qhat = tuple([x + dt * (w + lq * ei) for x, w, ei in zip(st.qhat, st.q2hat, e)])      # (13)
+        q2hat = tuple([w + dt * (a + z + lw * ei)
+                       for w, a, z, ei in zip(st.q2hat, acc, st.z[0], e)])                   # (14)
+        z = st.z
+        znew = []
+        for i in range(p - 1):                                                  # (15)-(16)
+            li = lam[p - 1 - i]
+            znew.append(tuple([a + dt * (b + li * ei) for a, b, ei in zip(z[i], z[i + 1], e)]))
+        l0 = lam[0]
+        znew.append(tuple([a + dt * l0 * ei for a, ei in zip(z[p - 1], e)]))      # (17)
+        return ObserverState(qhat, q2hat, tuple(znew))
+
+
+def force_estimate_f(jx, jy, H, z1) -> tuple[float, tuple[float, float]]:
+    """``force_estimate_n`` for a planar task space on Python floats (``jx``, ``jy``: the
+    rows of J): f = (J J^T)^-1 J H zhat_1 by the closed-form 2 x 2 solve."""
+    b0 = b1 = a00 = a01 = a11 = 0.0
+    for p, r, Hr in zip(jx, jy, H):
+        hz = sum([h * z for h, z in zip(Hr, z1)])
+        b0 += p * hz
+        b1 += r * hz
+        a00 += p * p
+        a01 += p * r
+        a11 += r * r
+    det = a00 * a11 - a01 * a01
+    f0, f1 = (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det
+    return math.sqrt(f0 * f0 + f1 * f1), (f0, f1)
 
 
 def force_estimate_n(J, H, z1):

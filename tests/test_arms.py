@@ -588,3 +588,72 @@ def test_ik_seeded_with_its_last_solution_reuses_its_kinematics_exactly():
         qc = cold.solve(x, qc.copy())
         np.testing.assert_array_equal(qw, qc)
         np.testing.assert_array_equal(warm.last_J, cold.last_J)
+
+
+# --------------------------------------------------------------------------- planar float path
+ARM3 = PlanarArm((0.3, 0.25, 0.2), (3.0, 1.5, 1.0), (0.4, 0.5, 0.6), (0.02, 0.01, 0.004),
+                 (1.2, 0.7, 0.3), G0)
+
+
+def test_three_link_kernels_written_out_equal_their_loops_bit_for_bit():
+    """The planar float path's n = 3 forms (``PlanarArm._dyn3``, ``_kin3``, the 3 x 3
+    ``linalg.cho_factor``/``cho_solve``, ``ContactPlantF._accel3``) do the operations of
+    the general loops in the same order; both equal the numpy model to rounding."""
+    from common import linalg
+    from plant_proc.plant import ContactPlantF
+    rng = np.random.default_rng(11)
+    plants = [ContactPlantF(ARM3, make_surface(k, **p), 1e-3, 1, alpha=3.0, beta=5.0)
+              for k, p in (("circle", dict(center_m=(0.4, 0.0), radius_m=0.1)),
+                           ("plane", dict(point_m=(0.3, 0.0), normal=(-1.0, 0.2))))]
+    for _ in range(300):
+        q, v, tau = (tuple(rng.uniform(-3.0, 3.0, 3).tolist()) for _ in range(3))
+        for jdq in (True, False):
+            assert ARM3._dyn3(q, v, jdq) == ARM3._dynn(q, v, jdq)
+        assert ARM3._kin3(q) == ARM3._kinn(q)
+        H, N, x, y, jx, jy, ax, ay = ARM3.dynf(q, v)
+        L = linalg.cho_factor(H)
+        assert L == linalg._cho_factor_n(H)
+        assert linalg.cho_solve(L, tau) == linalg._cho_solve_n(L, tau)
+        for p in plants:
+            for contact in (True, False):
+                assert p._accel3(q, v, tau, contact) == p._accel_f(q, v, tau, contact)
+        Hn, Nn, xn, Jn, jdn = ARM3.dyn(q, v)
+        np.testing.assert_allclose(H, Hn, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(N, Nn, rtol=0, atol=1e-12)
+        np.testing.assert_allclose((x, y, ax, ay), np.concatenate((xn, jdn)), rtol=0, atol=1e-13)
+        assert (jx, jy) == tuple(map(list, ARM3.jacobian(q)))
+        np.testing.assert_allclose(linalg.cho_solve(L, tau), np.linalg.solve(Hn, tau), rtol=1e-12)
+
+
+def test_planar_float_cores_equal_the_numpy_cores_to_rounding():
+    """planar3 for 300 ticks through the float cores (what ``make_plant``,
+    ``make_slave_controller`` and ``make_master`` give a planar arm) and through the numpy
+    n-joint cores: the same closed loop, different only by rounding (numpy's dot products
+    are fused multiply-adds)."""
+    from common.trajectory import DesiredForce, make_path
+    from harness.system import build
+    from master_proc.master import IdealMasterF, IdealMasterN
+    from plant_proc.plant import ContactPlantF
+    from slave_proc.controller import SlaveControllerF
+    sc = config.load(SCENARIOS / "planar3.toml")
+    fl = build(sc)
+    assert (type(fl.plant), type(fl.slave), type(fl.master)) == (ContactPlantF, SlaveControllerF, IdealMasterF)
+    h, m = sc.human, sc.master
+    cores = (ContactPlantN.from_scenario(sc), SlaveControllerN.from_scenario(sc),
+             IdealMasterN(sc.arm.build(), h.K_ph, h.K_vh, h.K_ih, h.k_Fh, h.k_Fih, m.k_Fv, m.k_Fiv,
+                          m.eta_per_s, make_path(h.path), DesiredForce(h.force), sc.run.period_s,
+                          sc.arm.rest(), h.null_space_gain))
+    jhat0 = tuple(sc.slave.estimator.initial_gradient)
+    states = [list(fl.initial_states()),
+              [cores[0].initial(fl.q0), cores[1].initial(fl.q0, jhat0), cores[2].initial(fl.q0, fl.x0)]]
+    worst = 0.0
+    for k in range(300):
+        rows = []
+        for (p, sl, ma), st in (((fl.plant, fl.slave, fl.master), states[0]), (cores, states[1])):
+            mc = ma.output(st[2], k)
+            st[1], tau, fb, sdiag = sl.step(st[1], p.measure(st[0]), mc)
+            st[0], truth = p.step(st[0], tau)
+            st[2], mdiag = ma.step(st[2], fb, k)
+            rows.append(np.array(truth + tuple(tau) + tuple(sdiag) + tuple(mdiag), dtype=float))
+        worst = max(worst, float(np.abs(rows[1] - rows[0]).max()))
+    assert worst < 1e-9, worst
