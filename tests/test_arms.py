@@ -656,4 +656,4 @@ def test_planar_float_cores_equal_the_numpy_cores_to_rounding():
             st[2], mdiag = ma.step(st[2], fb, k)
             rows.append(np.array(truth + tuple(tau) + tuple(sdiag) + tuple(mdiag), dtype=float))
         worst = max(worst, float(np.abs(rows[1] - rows[0]).max()))
-    assert worst < 1e-9, worst
+    assert worst < 1e-9, worst          # seen: 6e-11
