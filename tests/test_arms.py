@@ -657,3 +657,25 @@ def test_planar_float_cores_equal_the_numpy_cores_to_rounding():
             rows.append(np.array(truth + tuple(tau) + tuple(sdiag) + tuple(mdiag), dtype=float))
         worst = max(worst, float(np.abs(rows[1] - rows[0]).max()))
     assert worst < 1e-9, worst          # seen: 6e-11
+
+
+def test_planar_float_plant_leaves_and_retouches_the_surface_as_the_numpy_plant():
+    """ContactPlantF's release (lambda would pull) and re-contact (the inelastic impact's
+    projection) on planar3: the same mode changes and truth rows as ContactPlantN."""
+    from common.initial import initial_conditions
+    from plant_proc.plant import ContactPlantF
+    sc = config.load(SCENARIOS / "planar3.toml")
+    pf, pn = ContactPlantF.from_scenario(sc), ContactPlantN.from_scenario(sc)
+    q0 = initial_conditions(sc).q0
+    sf, sn = pf.initial(q0), pn.initial(q0)
+    arm, modes = pf.arm, []
+    for k in range(300):        # pull the tip off along the normal for 0.1 s, then push it back
+        n, J = pf.surf.grad(arm.fk(sf.q)), arm.jacobian(sf.q)
+        f = 15.0 if 50 <= k < 150 else -15.0
+        tau = tuple(f * (n[0] * J[0][j] + n[1] * J[1][j]) - 2.0 * sf.qd[j] for j in range(3))
+        sf, tf = pf.step(sf, tau)
+        sn, tn = pn.step(sn, tau)
+        assert sf.contact == sn.contact, k
+        np.testing.assert_allclose(tf, tn, rtol=0, atol=1e-12, err_msg=f"tick {k}")
+        modes.append(sf.contact)
+    assert modes[49] and not modes[100] and modes[-1]        # left the surface and came back
