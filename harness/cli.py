@@ -199,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
         if a.what in studies and a.mode != "reference":
             raise ValueError(f"--mode {a.mode}: only for teleop study delay and loss (the {a.what} "
                              f"study {'runs in one process' if a.what == 'transparency' else 'runs nothing'})")
+        if a.what in studies and a.cluster:
+            raise ValueError(f"--cluster: only for teleop study delay and loss (not the {a.what} study)")
         return __import__(studies.get(a.what, "harness.study"), fromlist=["main"]).main(a)
     sd.set_defaults(fn=run_study)
     sw = sub.add_parser("sweep", help="scenario keys over values, one reference run per cell (resumable)",

@@ -24,12 +24,28 @@ scenario's ``master.kind``), each other scheme once per delay (its own master de
 ``--force measured`` giving those the plant's true contact force instead of the observer's.
 Without ``--schemes`` the study is the paper scheme's, as before.
 
-Writes ``study.json`` (every run; ``rows``: one line per run with the scheme, the delay,
-``stable`` (finite, in contact, no protective stop: status ok or degraded) and the headline
-errors and ``channel_energy_min_j``; a summary per line of the figure: where each status
-first appears) and ``delay_study.png`` (force tracking, position tracking and transparency
-errors against delay, log y, one line per master or scheme, markers for lost-contact and
-diverged runs).
+The study is a preset of ``teleop sweep`` (harness/sweep.py): ``study_cells`` lists its runs
+as the sweep's explicit cells (not a grid: the paper scheme once per master, every other
+scheme once), and ``sweep.run_cells`` runs them, every run in
+``OUT/cells/<line>_d<delay>[_p<loss>]-<hash>/`` (``cell.json``: its parameters and scenario;
+``result.json``: its metrics, checks and status; ``run/``: the run directory), with the
+sweep's table (``sweep.csv``, ``sweep.md``, ``sweep.json``, ``sweep.parquet``: one row per
+run), progress bar, ``--jobs``, ``--mode`` (real time one run at a time) and ``--cluster
+ADDRESS`` (the runs as tasks on a Dask cluster, harness/cluster.py). Everything is validated
+before anything runs. The same command into the same ``--out`` resumes: a run whose
+``result.json`` exists is skipped (an interrupted or killed study runs only what is missing;
+delete a run's ``result.json`` to run it again; a new delay, loss or line adds its runs to
+the others), and a finished run that is not the one asked for now (another ``--ticks``,
+scenario or ``--mode``) is refused before anything runs, naming the run and the keys that
+differ: give a new ``--out`` for that.
+
+Then writes, from the cells' results, ``study.json`` (every run; ``rows``: one line per run
+with the scheme, the delay, ``stable`` (finite, in contact, no protective stop: status ok or
+degraded) and the headline errors and ``channel_energy_min_j``; a summary per line of the
+figure: where each status first appears) and ``delay_study.png`` (force tracking, position
+tracking and transparency errors against delay, log y, one line per master or scheme,
+markers for lost-contact and diverged runs); ``runs[].run_dir`` is ``cells/<id>/run``;
+``ran`` and ``skipped`` count the runs this invocation ran and found finished.
 
 ``teleop study loss --losses 0,0.05,0.1,0.2 --delays 5`` runs the same lines at one delay
 (``--delays``, default 5 ticks) over Bernoulli loss probabilities on both master links (one
@@ -104,6 +120,9 @@ def add_arguments(p) -> None:
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes, default 1)")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="study delay/loss: run the runs on the Dask scheduler at ADDRESS "
+                        "(tcp://HOST:PORT) instead of local processes, as teleop sweep --cluster")
     p.add_argument("--mode", choices=MODES, default="reference",
                    help="study delay/loss: each run in one process (default), or as the three "
                         "processes in lock-step, or in real time (one at a time; the rows gain the "
@@ -389,75 +408,84 @@ def _summary(runs: list[dict], masters: list[str], x: str = "delay_ticks") -> di
     return out
 
 
-def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
-                ticks: int | None = None, jobs: int = 1, progress: bool = True,
-                keep_records: bool = False, scenario_path: str | None = None,
+def study_cells(sc, delays, masters, loss: float = 0.0, seed: int = 1,
                 schemes: list[str] | None = None, force: str = "estimated",
-                losses: list[float] | None = None, mode: str = "reference") -> dict:
-    """Run the sweep, write ``study.json`` and ``delay_study.png`` in ``out``; return the
-    study dictionary.  ``losses``: a loss study instead (``delays``: its one delay),
-    ``loss_study.png``.  ``mode``: how each run runs (``run_one``)."""
+                losses: list[float] | None = None) -> tuple[list[tuple], list[dict]]:
+    """The study as the sweep's explicit cells (``harness.sweep.run_cells``): not a grid,
+    the paper scheme once per master, every other scheme once (its own master device), each
+    at every delay (or, with ``losses``, at the one delay over every loss probability).
+    Returns (the lines of the figure: (scheme, master, label) each; the cells, each named
+    ``<label>_d<delay>[_p<loss>]`` and with the params scheme, master, label, force,
+    delay_ticks, loss_p: its row's columns)."""
     from common import config
-    if mode not in MODES:
-        raise ValueError(f"--mode: one of {', '.join(MODES)}, got {mode!r}")
-    if mode == "realtime" and jobs > 1:
-        # runs side by side would share the CPUs and measure each other, not the scheme
-        raise ValueError(f"--mode realtime runs one run at a time on this machine: drop --jobs {jobs}")
-    if not 0.0 <= loss <= 1.0:
-        raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
-    if losses is not None and len(delays) != 1:
-        raise ValueError(f"--delays: a loss study runs at one delay, got {list(delays)}")
     points = [(delays[0], p) for p in losses] if losses is not None else [(d, loss) for d in delays]
-    if ticks is not None:
-        sc = config.with_ticks(sc, ticks)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    dt = sc.run.period_s
-    jobs_list = []
     lines = []            # (scheme, master, label): one line of the figure each
     for sch in schemes or ["paper"]:
         if sch == "paper":
             lines += [("paper", mk, mk) for mk in masters]
         else:
             lines.append((sch, None, sch + ("-measured" if force == "measured" else "")))
+    cells = []
     for sch, mk, label in lines:
         for d, p in points:
             s = scenario_for(sc, mk or sc.master.kind, d, p, seed, sch, force)
             name = f"{label}_d{d:05d}" + (f"_p{p:g}" if losses is not None else "")
-            jobs_list.append((label, d, config.to_dict(s), str(out / "runs" / name), sch, mk, p))
+            params = {"scheme": sch, "master": mk, "label": None if sch == "paper" else label,
+                      "force": None if sch == "paper" else force, "delay_ticks": d, "loss_p": p}
+            cells.append({"name": name, "params": params, "seed": seed, "scenario": config.to_dict(s)})
+    return lines, cells
+
+
+def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
+                ticks: int | None = None, jobs: int = 1, progress: bool = True,
+                keep_records: bool = False, scenario_path: str | None = None,
+                schemes: list[str] | None = None, force: str = "estimated",
+                losses: list[float] | None = None, mode: str = "reference",
+                cluster: str | None = None) -> dict:
+    """Run (or resume) the study in ``out`` as a preset of the sweep (``study_cells`` run by
+    ``harness.sweep.run_cells``: ``cells/<id>/``, ``sweep.csv|md|json|parquet``), then write
+    ``study.json`` and ``delay_study.png`` from the cells' results; return the study
+    dictionary.  ``losses``: a loss study instead (``delays``: its one delay),
+    ``loss_study.png``.  ``mode``: how each run runs (``run_one``); ``cluster``: on the Dask
+    scheduler at that address (harness/cluster.py)."""
+    from common import config
+
+    from . import sweep
+    sweep.check_mode(mode, jobs, cluster, what="run")
+    if not 0.0 <= loss <= 1.0:
+        raise ValueError(f"--loss: a probability in [0, 1], got {loss}")
+    if losses is not None and len(delays) != 1:
+        raise ValueError(f"--delays: a loss study runs at one delay, got {list(delays)}")
+    if ticks is not None:
+        sc = config.with_ticks(sc, ticks)
+    out = Path(out)
+    dt = sc.run.period_s
+    lines, cells = study_cells(sc, delays, masters, loss, seed, schemes, force, losses)
     t0 = time.perf_counter()
-    results: dict[int, dict] = {}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(jobs_list), unit="run", desc="teleop study delay", file=sys.stderr)
 
-    def done(i, res):
-        results[i] = res
-        mk, d = jobs_list[i][:2]
-        if bar is not None:
-            m = res["metrics"]
-            f = lambda k: "-" if m.get(k) is None else f"{m[k]:.3g}"   # noqa: E731
-            at = f"p = {jobs_list[i][6]:<5g}" if losses is not None else f"d = {d:5d} ticks"
-            bar.write(f"  {mk:8s} {at}: {res['status']:12s} force {f('force_err_rms_n')} N, "
-                      f"pos {f('pos_err_rms_mm')} mm, transparency {f('transparency_err_rms_n')} N "
-                      f"({res['wall_time_s']:.1f} s)", file=sys.stderr)
-            bar.update(1)
+    def describe(cell, res):
+        c, m = cell["params"], res["metrics"]
+        f = lambda k: "-" if m.get(k) is None else f"{m[k]:.3g}"   # noqa: E731
+        at = f"p = {c['loss_p']:<5g}" if losses is not None else f"d = {c['delay_ticks']:5d} ticks"
+        return (f"  {c['label'] or c['master']:8s} {at}: {res['status']:12s} force {f('force_err_rms_n')} N, "
+                f"pos {f('pos_err_rms_mm')} mm, transparency {f('transparency_err_rms_n')} N "
+                f"({res['wall_time_s']:.1f} s)")
 
-    run_many([(j[2], j[3]) for j in jobs_list], jobs, done, keep_records, mode)
-    if bar is not None:
-        bar.close()
+    what = "loss" if losses is not None else "delay"
+    res = sweep.run_cells(cells, out, {"preset": f"study {what}", "seed": seed, "ticks": sc.run.ticks},
+                          jobs=jobs, progress=progress, cluster=cluster, mode=mode,
+                          keep_records=keep_records, desc=f"teleop study {what}", describe=describe)
     runs = []
-    for i, (label, d, _, rdir, sch, mk, p) in enumerate(jobs_list):
-        r = results[i]
-        m = r["metrics"]
-        run = {"master": mk, "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt, "loss_p": p,
-               "status": r["status"], "reason": r["reason"], "metrics": m,
+    for cid, cell, r in zip(res["ids"], cells, res["results"]):
+        c, m = cell["params"], r["metrics"]
+        d, sch = c["delay_ticks"], c["scheme"]
+        run = {"master": c["master"], "delay_ticks": d, "delay_s": d * dt, "round_trip_s": 2 * d * dt,
+               "loss_p": c["loss_p"], "status": r["status"], "reason": r["reason"], "metrics": m,
                "checks": r["checks"], "wall_time_s": r["wall_time_s"],
-               "run_dir": str(Path(rdir).relative_to(out)), "scheme": sch,
+               "run_dir": f"cells/{cid}/run", "scheme": sch,
                "stable": r["status"] in ("ok", "degraded")}
         if sch != "paper":
-            run["label"], run["force"] = label, force
+            run["label"], run["force"] = c["label"], c["force"]
         run.update({k: m.get(k) for k in ROW_METRICS + (TIMING_KEYS if mode == "realtime" else ())})
         runs.append(run)
     x = "loss_p" if losses is not None else "delay_ticks"
@@ -485,6 +513,8 @@ def study_delay(sc, delays, masters, out, loss: float = 0.0, seed: int = 1,
                  for r in runs],
         "summary": _summary(runs, [label for _, _, label in lines], x),
         "wall_time_s": time.perf_counter() - t0,
+        "cells": res["cells"], "ran": res["ran"], "skipped": res["skipped"],
+        "table": ["sweep.csv", "sweep.md", "sweep.json", "sweep.parquet"],
     }
     if losses is not None:
         study["losses"] = list(losses)
@@ -655,10 +685,16 @@ def main(args) -> int:
     if force not in ("estimated", "measured"):
         raise ValueError(f"--force: estimated or measured, got {force!r}")
     out = Path(g("out", "runs/delay-study"))
-    study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
-                        ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
-                        keep_records=bool(g("keep_records", False)), scenario_path=scenario_path,
-                        schemes=schemes, force=force, losses=losses, mode=g("mode", "reference"))
+    from .cluster import ClusterError
+    try:
+        study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
+                            ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
+                            keep_records=bool(g("keep_records", False)), scenario_path=scenario_path,
+                            schemes=schemes, force=force, losses=losses, mode=g("mode", "reference"),
+                            cluster=g("cluster"))
+    except ClusterError as e:              # no Dask, a silent scheduler, cells that failed there
+        print(f"teleop study: error: {e}", file=sys.stderr)
+        return 2
     _print_summary(study)
     print(f"wrote {out / 'study.json'} and {out / figure_name(study)} ({study['wall_time_s']:.1f} s)")
     return 0

@@ -11,7 +11,12 @@ cell.  Values are read as TOML values (``5``, ``0.1``, ``true``, ``"wave"`` or b
 cell's scenario is built and validated before anything runs, so a bad key or value fails at
 once, naming it.  Each cell is ``harness.study.run_one`` (the study's metrics, checks and
 status) in ``DIR/cells/<id>/``; a cell whose ``result.json`` exists is skipped, so an
-interrupted sweep resumes where it stopped.  The results: ``DIR/sweep.json``,
+interrupted sweep resumes where it stopped; a finished cell that is not the one asked for
+now (its scenario, kept in ``cell.json``, differs, e.g. another ``--ticks``, or it ran in
+another ``--mode``) is refused before anything runs, naming the cell and the keys, so a
+directory never mixes two grids.  ``run_cells`` is that machinery for any list of cells:
+``teleop study delay|loss`` is a preset of the sweep, its runs the explicit cells of
+``harness.study.study_cells``.  The results: ``DIR/sweep.json``,
 ``DIR/sweep.csv`` and ``DIR/sweep.md`` (one row per cell).  ``--jobs N`` runs N cells at once
 in local worker processes; ``--cluster tcp://HOST:PORT`` runs them as tasks on an existing
 Dask distributed cluster instead (the ``cluster`` extra; harness/cluster.py), with the same
@@ -145,9 +150,46 @@ def grid(base, sets: list[str], seeds: int = 1) -> list[dict]:
 
 
 def cell_id(i: int, cell: dict) -> str:
+    """``c<i>-<hash of the params and the seed>``, or ``<name>-<hash>`` for a cell that has a
+    ``name`` (a preset's cell: its directory does not depend on its place in the list, so a
+    preset run again with more values reuses the cells it already ran)."""
     h = hashlib.blake2b(json.dumps([cell["params"], cell["seed"]], sort_keys=True).encode(),
                         digest_size=4).hexdigest()
-    return f"c{i:04d}-{h}"
+    return f"{cell['name']}-{h}" if cell.get("name") else f"c{i:04d}-{h}"
+
+
+def _differences(a, b, where: str = "") -> list[str]:
+    """The dotted keys at which two scenario dictionaries differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [k for key in sorted(set(a) | set(b), key=str)
+                for k in _differences(a.get(key), b.get(key), f"{where}.{key}" if where else str(key))]
+    return [] if a == b else [where or "the scenario"]
+
+
+def _check_finished(out: Path, ids: list[str], cells: list[dict], mode: str) -> None:
+    """A finished cell in ``out`` must be the one asked for now (the same scenario, run in the
+    same mode): a SweepError naming the cell and what differs otherwise, before anything runs,
+    so a directory never mixes the results of two different grids."""
+    for cid, c in zip(ids, cells):
+        d = out / "cells" / cid
+        if not (d / "result.json").exists():
+            continue
+        try:
+            had = json.loads((d / "cell.json").read_text())
+            ran = json.loads((d / "result.json").read_text()).get("mode", "reference")
+        except (OSError, ValueError):
+            raise SweepError(f"{d}: an unreadable cell.json or result.json; delete the cell "
+                             "to run it again") from None
+        why = []
+        if "scenario" in had:          # a cell.json of an older sweep has none: not checked
+            diff = _differences(had["scenario"], json.loads(json.dumps(c["scenario"])))
+            if diff:
+                why.append("its scenario differs at " + ", ".join(diff[:6]) + (" ..." if len(diff) > 6 else ""))
+        if ran != mode:
+            why.append(f"it ran in --mode {ran}, not {mode}")
+        if why:
+            raise SweepError(f"--out {out}: the finished cell {cid} is not the one asked for now "
+                             f"({'; '.join(why)}): give a new --out, or delete {d} to run it again")
 
 
 def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, jobs: int = 1,
@@ -156,31 +198,61 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
     """Run (or resume) the sweep in ``out``, on the Dask scheduler at ``cluster`` if given;
     returns the sweep dictionary."""
     from common import config
-
-    from .study import run_many
     if ticks is not None:
         base = config.with_ticks(base, ticks)
+    check_mode(mode, jobs, cluster)
+    cells = grid(base, sets, seeds)              # everything validated before any run
+    res = run_cells(cells, out, {"sets": list(sets), "seeds": seeds, "ticks": base.run.ticks},
+                    jobs=jobs, progress=progress, cluster=cluster, mode=mode)
+    if figures:
+        plot(res, Path(out) / "sweep.png")
+    return res
+
+
+def check_mode(mode: str, jobs: int, cluster: str | None = None, what: str = "cell") -> None:
+    """--mode realtime runs one cell at a time (a SweepError naming the option otherwise)."""
+    if mode not in MODES:
+        raise SweepError(f"--mode: one of {', '.join(MODES)}, got {mode!r}")
     if mode == "realtime" and (jobs > 1 or cluster):
         # cells side by side would share the CPUs and measure each other, not the scheme
-        raise SweepError(f"--mode realtime runs one cell at a time on this machine: drop "
+        raise SweepError(f"--mode realtime runs one {what} at a time on this machine: drop "
                          f"{'--cluster' if cluster else f'--jobs {jobs}'}")
-    cells = grid(base, sets, seeds)              # everything validated before any run
-    client = _cluster.connect(cluster) if cluster else None     # a bad address: before any write
+
+
+def run_cells(cells: list[dict], out, meta: dict, jobs: int = 1, progress: bool = True,
+              cluster: str | None = None, mode: str = "reference", keep_records: bool = False,
+              desc: str = "teleop sweep", describe=None) -> dict:
+    """The sweep's machinery for any list of cells ({"params": {column: value}, "seed": s,
+    "scenario": dict, optional "name"}, e.g. ``grid``'s, or a preset's explicit cells): each
+    cell ``study.run_one`` in ``out/cells/<id>/`` unless its ``result.json`` is there (a
+    finished cell that is not the one asked for now: a SweepError before anything runs),
+    locally in ``jobs`` processes or on the Dask scheduler at ``cluster``; then
+    ``sweep.json`` (``meta`` under "sweep", with the keys and the mode), ``sweep.csv``,
+    ``sweep.md`` and ``sweep.parquet``, one row per cell in the order of ``cells``.
+    ``describe(cell, result)``: a line to print above the progress bar as each cell ends."""
+    from .study import run_many
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     ids = [cell_id(i, c) for i, c in enumerate(cells)]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise SweepError(f"the cells {', '.join(dup[:5])} are given twice")
+    if out.exists():
+        _check_finished(out, ids, cells, mode)
+    client = _cluster.connect(cluster) if cluster else None     # a bad address: before any write
+    out.mkdir(parents=True, exist_ok=True)
     todo = []
     for cid, c in zip(ids, cells):
         d = out / "cells" / cid
         if not (d / "result.json").exists():
             d.mkdir(parents=True, exist_ok=True)
-            (d / "cell.json").write_text(json.dumps({"params": c["params"], "seed": c["seed"]}, indent=1))
+            (d / "cell.json").write_text(json.dumps({"params": c["params"], "seed": c["seed"],
+                                                     "scenario": c["scenario"]}, indent=1))
             todo.append((cid, c))
     t0 = time.perf_counter()
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(cells), initial=len(cells) - len(todo), unit="cell", desc="teleop sweep",
+        bar = tqdm(total=len(cells), initial=len(cells) - len(todo), unit="cell", desc=desc,
                    file=sys.stderr)
 
     def done(i, res):
@@ -188,6 +260,8 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
         (out / "cells" / cid / "result.json").write_text(json.dumps(res, indent=1))
         (out / "cells" / cid / "error.txt").unlink(missing_ok=True)     # a failed earlier try
         if bar is not None:
+            if describe is not None:
+                bar.write(describe(c, res), file=sys.stderr)
             bar.update(1)
 
     failures = []
@@ -198,16 +272,18 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
         failures.append(f"{cid}: {message}")
 
     runs = [(c["scenario"], str(out / "cells" / cid / "run")) for cid, c in todo]
-    if client is None:
-        run_many(runs, jobs, done, mode=mode)
-    else:
-        try:
-            _cluster.run_many(client, [(cid, *r) for (cid, _), r in zip(todo, runs)], done, failed,
-                              mode=mode)
-        finally:
-            client.close()
-    if bar is not None:
-        bar.close()
+    try:
+        if client is None:
+            run_many(runs, jobs, done, keep_records, mode)
+        else:
+            try:
+                _cluster.run_many(client, [(cid, *r) for (cid, _), r in zip(todo, runs)], done, failed,
+                                  keep_records, mode)
+            finally:
+                client.close()
+    finally:
+        if bar is not None:
+            bar.close()
     if failures:
         more = f"; and {len(failures) - 10} more" if len(failures) > 10 else ""
         raise _cluster.ClusterError(
@@ -215,21 +291,27 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
             f"their cells/<id>/error.txt; a resumed sweep runs them again): "
             + "; ".join(failures[:10]) + more)
     extra = REALTIME_COLUMNS if mode == "realtime" else ()
-    rows = []
+    rows, results = [], []
     for cid, c in zip(ids, cells):
         r = json.loads((out / "cells" / cid / "result.json").read_text())
+        results.append(r)
         m = r["metrics"]
         row = {"cell": cid, **c["params"], "seed": c["seed"], "status": r["status"],
                "stable": r["status"] in ("ok", "degraded")}
         row.update({k: m.get(k) for k in COLUMNS + extra if k not in row})
         rows.append(row)
     keys = list(dict.fromkeys(k for c in cells for k in c["params"]))
-    res = {"sweep": {"sets": list(sets), "seeds": seeds, "ticks": base.run.ticks, "keys": keys,
-                     "mode": mode},
+    res = {"sweep": {**meta, "keys": keys, "mode": mode},
            "cells": len(cells), "ran": len(todo), "skipped": len(cells) - len(todo),
            "wall_time_s": time.perf_counter() - t0, "rows": rows}
     (out / "sweep.json").write_text(json.dumps(res, indent=1))
-    cols = ["cell"] + keys + ["seed"] + list(COLUMNS + extra)
+    write_tables(rows, ["cell"] + keys + ["seed"] + list(COLUMNS + extra), out)
+    res["ids"], res["results"] = ids, results        # for a preset: not in sweep.json
+    return res
+
+
+def write_tables(rows: list[dict], cols: list[str], out: Path) -> None:
+    """``sweep.csv``, ``sweep.md`` and ``sweep.parquet`` in ``out``."""
     with open(out / "sweep.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
@@ -240,9 +322,6 @@ def sweep(base, sets: list[str], out, seeds: int = 1, ticks: int | None = None, 
     md += ["| " + " | ".join(fmt(r.get(k)) for k in cols) + " |" for r in rows]
     (out / "sweep.md").write_text("\n".join(md) + "\n")
     write_parquet(rows, cols, out / "sweep.parquet")
-    if figures:
-        plot(res, out / "sweep.png")
-    return res
 
 
 def write_parquet(rows: list[dict], cols: list[str], path) -> None:

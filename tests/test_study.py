@@ -155,3 +155,116 @@ def test_a_realtime_study_carries_each_runs_verdict_and_timing(tmp_path):
     assert row["verdict"] == json.loads((run / "metrics.json").read_text())["verdict"]
     with pytest.raises(ValueError, match="drop --jobs 2"):
         study.main(p.parse_args(["--mode", "realtime", "--jobs", "2", "--out", str(tmp_path / "x")]))
+
+
+# ------------------------------------------------------------------ a preset of the sweep
+SHORT = 400
+
+
+def _short_study(out, **kw):
+    from common import config
+    from conftest import PAPER
+    kw = {"ticks": SHORT, "progress": False, **kw}
+    return study.study_delay(config.load(PAPER), kw.pop("delays", [0, 4]), kw.pop("masters", ["ideal"]),
+                             out, **kw)
+
+
+def test_the_study_is_a_preset_of_the_sweep_its_rows_those_of_run_one(tmp_path):
+    """Each run is a sweep cell (cells/<id>/result.json, one row of sweep.csv); every row's
+    values are those of ``run_one`` on the study's scenario, run here directly."""
+    import csv
+
+    from common import config
+    from conftest import PAPER
+    s = _short_study(tmp_path / "s", schemes=["paper", "direct"], force="measured", loss=0.1)
+    assert (s["cells"], s["ran"], s["skipped"]) == (4, 4, 0)
+    table = list(csv.DictReader(open(tmp_path / "s" / "sweep.csv")))
+    assert [(r["scheme"], r["delay_ticks"]) for r in table] == [("paper", "0"), ("paper", "4"),
+                                                                ("direct", "0"), ("direct", "4")]
+    base = config.with_ticks(config.load(PAPER), SHORT)
+    for row, run, t in zip(s["rows"], s["runs"], table):
+        sch = row["scheme"]
+        sc = study.scenario_for(base, "ideal" if sch == "paper" else base.master.kind, row["delay_ticks"],
+                                0.1, 1, sch, "measured")
+        direct = study.run_one(config.to_dict(sc), str(tmp_path / "direct" / f"{sch}{row['delay_ticks']}"))
+        m = direct["metrics"]
+        assert row == {"scheme": sch, "master": "ideal" if sch == "paper" else None,
+                       "label": None if sch == "paper" else "direct-measured",
+                       "force": None if sch == "paper" else "measured", "delay_ticks": row["delay_ticks"],
+                       "loss_p": 0.1, "stable": direct["status"] in ("ok", "degraded"),
+                       "status": direct["status"], **{k: m.get(k) for k in study.ROW_METRICS}}
+        assert run["checks"] == direct["checks"] and run["reason"] == direct["reason"]
+        cell = tmp_path / "s" / run["run_dir"]
+        assert cell.parent.name == t["cell"] and (cell.parent / "result.json").exists()
+        assert t["status"] == row["status"]
+
+
+def test_a_study_run_again_skips_its_finished_runs(tmp_path, monkeypatch):
+    out = tmp_path / "s"
+    a = _short_study(out, delays=[0, 3, 6])
+    ran = []
+    real = study.run_one
+    monkeypatch.setattr(study, "run_one", lambda sc, d, *a, **k: ran.append(d) or real(sc, d, *a, **k))
+    b = _short_study(out, delays=[0, 3, 6])
+    assert ran == [] and (b["ran"], b["skipped"]) == (0, 3) and b["rows"] == a["rows"]
+    gone = out / a["runs"][1]["run_dir"]
+    (gone.parent / "result.json").unlink()
+    c = _short_study(out, delays=[0, 3, 6])
+    assert ran == [str(gone)] and (c["ran"], c["skipped"]) == (1, 2) and c["rows"] == a["rows"]
+    # another delay: the cells of the others are reused (a cell is keyed by its parameters)
+    d = _short_study(out, delays=[0, 3, 6, 9])
+    assert len(ran) == 2 and ran[-1].endswith("run") and "_d00009-" in ran[-1]
+    assert d["rows"][:3] == a["rows"] and d["rows"][3]["delay_ticks"] == 9
+
+
+def test_an_interrupted_study_resumes(tmp_path, monkeypatch):
+    """A run that kills the study (here: run_one raising; a killed worker or ^C alike) leaves the
+    finished cells; the study run again runs the rest only and writes the same study."""
+    out = tmp_path / "s"
+    real, ran = study.run_one, []
+
+    def dies_second(sc, d, *a, **k):
+        ran.append(d)
+        if len(ran) == 2:
+            raise RuntimeError("the second run was killed")
+        return real(sc, d, *a, **k)
+    monkeypatch.setattr(study, "run_one", dies_second)
+    with pytest.raises(RuntimeError, match="killed"):
+        _short_study(out, delays=[0, 3, 6])
+    assert not (out / "study.json").exists()
+    assert len(list(out.glob("cells/*/result.json"))) == 1
+    b = _short_study(out, delays=[0, 3, 6])
+    assert (b["ran"], b["skipped"]) == (2, 1) and len(ran) == 4
+    fresh = _short_study(tmp_path / "fresh", delays=[0, 3, 6])
+    assert b["rows"] == fresh["rows"]
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"ticks": SHORT + 100}, "differs at run.duration_s"),
+    ({"mode": "lockstep"}, "ran in --mode reference, not lockstep"),
+])
+def test_a_changed_study_into_a_finished_directory_is_refused(tmp_path, monkeypatch, change, words):
+    out = tmp_path / "s"
+    _short_study(out, delays=[2])
+    before = {p: p.read_text() for p in out.rglob("*.json")}
+    monkeypatch.setattr(study, "run_one", lambda *a, **k: pytest.fail("ran a cell"))
+    with pytest.raises(ValueError, match=f"--out .*not the one asked for now .*{words}.*new --out"):
+        _short_study(out, delays=[2], **change)
+    assert {p: p.read_text() for p in out.rglob("*.json")} == before
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["delay", "--schemes", "paper,bogus"], "--schemes"),
+    (["delay", "--master", "hydraulic"], "--master"),
+    (["delay", "--delays", "-3"], "--delays"),
+    (["delay", "--loss", "2"], "--loss"),
+    (["delay", "--mode", "realtime", "--jobs", "2"], "drop --jobs 2"),
+])
+def test_bad_study_arguments_fail_before_anything_runs(argv, key, tmp_path, monkeypatch):
+    p = argparse.ArgumentParser()
+    p.add_argument("what")
+    study.add_arguments(p)
+    monkeypatch.setattr(study, "run_one", lambda *a, **k: pytest.fail("ran a cell"))
+    with pytest.raises(ValueError, match=key):
+        study.main(p.parse_args(argv + ["--out", str(tmp_path / "s"), "--quiet", "--ticks", "50"]))
+    assert not (tmp_path / "s").exists()

@@ -57,6 +57,13 @@ def test_resume_skips_finished_cells(tmp_path):
     assert all(r["status"] in ("ok", "degraded") for r in rows)
     assert json.loads((out / "sweep.json").read_text())["cells"] == 3
     assert (out / "sweep.md").read_text().count("\n") == 2 + 3
+    # the same grid on another base (or in another mode) into it: refused before any cell runs
+    with pytest.raises(sweep.SweepError, match=r"not the one asked for now \(its scenario differs at "
+                                               r"run.duration_s\).*new --out"):
+        sweep.sweep(BASE, ["links.master_to_slave=0,3,6"], out, ticks=1200, progress=False)
+    with pytest.raises(sweep.SweepError, match="ran in --mode reference, not lockstep"):
+        sweep.sweep(BASE, ["links.master_to_slave=0"], out, ticks=1100, progress=False, mode="lockstep")
+    assert json.loads((out / "sweep.json").read_text())["cells"] == 3
 
 
 def test_lockstep_cells_equal_the_reference_cells_and_the_outputs(tmp_path):

@@ -85,6 +85,24 @@ def test_cluster_cells_equal_local_and_resume(dask_cluster, tmp_path, capsys):
     assert again["rows"][:4] == local["rows"]
 
 
+def test_a_study_on_the_cluster_equals_the_local_study(dask_cluster, tmp_path, capsys):
+    """``teleop study delay --cluster``: the study's cells as tasks; the same rows as the local
+    study; run again, nothing runs."""
+    argv = ["study", "delay", "--scenario", str(PAPER), "--ticks", "400", "--quiet", "--delays", "0,3",
+            "--schemes", "paper,direct"]
+    assert cli.main(argv + ["--out", str(tmp_path / "local")]) == 0
+    for _ in range(2):
+        assert cli.main(argv + ["--out", str(tmp_path / "dist"), "--cluster", dask_cluster.scheduler_address]) == 0
+    local, dist = (json.loads((tmp_path / d / "study.json").read_text()) for d in ("local", "dist"))
+    assert dist["rows"] == local["rows"] and len(dist["rows"]) == 4
+    assert (dist["ran"], dist["skipped"]) == (0, 4)
+    assert (tmp_path / "dist" / "sweep.csv").read_text() == (tmp_path / "local" / "sweep.csv").read_text()
+    capsys.readouterr()
+    assert cli.main(["study", "transparency", "--cluster", dask_cluster.scheduler_address,
+                     "--out", str(tmp_path / "t")]) == 2
+    assert "--cluster: only for teleop study delay and loss" in capsys.readouterr().err
+
+
 def _boom(sc_dict: dict, keep_records: bool = False, mode: str = "reference"):
     """A task that raises for the cells of delay 3 (runs on a worker)."""
     if sc_dict["links"]["master_to_slave"] == 3:
