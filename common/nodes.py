@@ -16,6 +16,7 @@ Per tick k (N = scenario ticks):
 """
 from __future__ import annotations
 
+from math import isfinite as _isfinite
 from typing import NamedTuple
 
 from . import schema
@@ -47,10 +48,7 @@ class InputSpec(NamedTuple):
 
 
 def _finite(vals) -> bool:
-    for v in vals:
-        if not (v - v == 0.0):     # False for NaN and +-inf
-            return False
-    return True
+    return all(map(_isfinite, vals))        # the loop in C: every tick, every output
 
 
 class Node:

@@ -80,6 +80,10 @@ if _libc is not None and hasattr(_libc, "clock_nanosleep"):
         ctypes.POINTER(_Timespec),
     ]
     _clock_nanosleep.restype = ctypes.c_int
+    # the same function without argtypes, for the 1 kHz sleep: the arguments are already C
+    # ints and a byref, and ctypes' conversion through argtypes costs ~1.3 us a call here
+    _clock_nanosleep_raw = _libc["clock_nanosleep"]
+    _clock_nanosleep_raw.restype = ctypes.c_int
 
 _prctl = None
 if _libc is not None and hasattr(_libc, "prctl"):
@@ -114,10 +118,10 @@ def sleep_until_ns(deadline_ns: int) -> None:
         return
     if deadline_ns < 0:
         return
-    ts = _Timespec(deadline_ns // _NS_PER_S, deadline_ns % _NS_PER_S)
+    ts = _Timespec(*divmod(deadline_ns, _NS_PER_S))
     ref = ctypes.byref(ts)
     while True:
-        rc = _clock_nanosleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ref, None)
+        rc = _clock_nanosleep_raw(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ref, None)
         if rc == 0:
             return
         if rc == errno.EINTR:

@@ -42,6 +42,7 @@ from .rtclock import (PeriodicTimer, describe_scheduling, drop_rt, monotonic_ns,
                       sleep_until_ns, thread_census)
 
 STATUS_EVERY_S = 0.5
+STATUS_EVERY_NS = int(STATUS_EVERY_S * 1e9)
 # real time: a wake-up this late is checked for a host stall (all three processes late over a
 # common interval); far below the shortest watchdog (10 ticks), above the loop's usual jitter
 HOST_STALL_MS = 3.0
@@ -49,6 +50,7 @@ STALL_WAIT_NS = 3_000_000      # how long a late process waits for its peers' st
 STEAL_LAG_NS = 30_000_000      # how long the plant re-checks a late report against steal time
 DEFER_NS = 150_000_000         # how long a watchdog trip waits to learn whether it is a host stall
 MAX_EVENTS = 1000
+_NAN = float("nan")
 RING_ROWS_MAX = 65536
 SAFE_HOLD_TICKS = 5            # a survivor stops after this many ticks in its safe state
 MAX_PAUSE_TICKS = 1000         # a longer host stall is not paused: the run ends (host_stall)
@@ -95,6 +97,7 @@ class _Input:
         self.k_now = 0
         self.max_lead = max_lead
         self._drained_after_loss = False
+        self._unpack, self._offer = codec.unpack, self.rx.offer     # bound once: per message
 
     @property
     def last_stamp(self):
@@ -106,21 +109,23 @@ class _Input:
         if not raw:               # the watchdog's wake-up sample
             return
         try:
-            d = self.codec.decode(raw)
+            m = self._unpack(raw)         # the checked message, flat: m[4] tick, m[6] send time
         except schema.DecodeError as e:
             self.rejected[e.reason] += 1
             return
         self.last_arrival_ns = now_ns
-        ref = self.k_now if self.clock_tick is None else max(self.k_now, self.clock_tick())
-        if d.tick > ref + self.max_lead:
+        tick = m[4]
+        # the wall clock's tick is read only for a stamp the loop's own tick would reject
+        if tick > self.k_now + self.max_lead and (
+                self.clock_tick is None or tick > max(self.k_now, self.clock_tick()) + self.max_lead):
             self.rejected["future"] += 1
             return
-        why = self.rx.offer(d.tick, d.values)
+        why = self._offer(tick, m[7:])
         if why:
             self.rejected[why] += 1
             return
         self.received += 1
-        self._lat[d.tick] = now_ns - d.send_ns
+        self._lat[tick] = now_ns - m[6]
 
     def drain(self):
         now = monotonic_ns()
@@ -174,20 +179,24 @@ class _Input:
     def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
         """Real time: the newest message usable by tick k, else the last one used."""
         self.k_now = k
-        self.drain()
+        now = monotonic_ns()                    # drain(), inlined: every real-time tick
+        for raw in self.sub.drain():
+            self._accept(raw, now)
         return self._select(k, stamp)
 
     def _select(self, k, stamp):
-        before = self.rx.last_stamp
-        out = self.rx.select(k, stamp)
-        s = self.rx.last_stamp
+        rx = self.rx
+        before = rx.last_stamp
+        out = rx.select(k, stamp)
+        s = rx.last_stamp
+        if s == before:
+            self.used_latency_us = _NAN
+            return out
         lat = self._lat
-        if s != before and s in lat:
-            self.used_latency_us = lat[s] / 1e3
-        else:
-            self.used_latency_us = float("nan")
-        if lat and s != before:
-            for t in [t for t in lat if t <= s]:
+        v = lat.pop(s, None)
+        self.used_latency_us = _NAN if v is None else v / 1e3
+        if lat:
+            for t in [t for t in lat if t < s]:
                 del lat[t]
         return out
 
@@ -413,9 +422,10 @@ class ProcessRunner:
     def _ctl(self, kind, **kw):
         self.ctl_pub(schema.encode_control(kind, self.node.name, self.run_id, **kw))
 
-    def _ctl_events(self):
+    def _ctl_events(self, raws=None):
+        """The control events received (``raws``: already drained), decoded."""
         out = []
-        for raw in self.ctl_sub.drain():
+        for raw in self.ctl_sub.drain() if raws is None else raws:
             try:
                 out.append(schema.decode_control(raw, self.run_id))
             except schema.DecodeError:
@@ -490,7 +500,14 @@ class ProcessRunner:
         """Read the control events of the run (every real-time tick, ~1 us when there are
         none): the peers' late reports (the plant decides on them) and the plant's decisions
         (every process applies each one once)."""
-        for ev in self._ctl_events():
+        raws = self.ctl_sub.drain()
+        if raws:
+            self._on_ctl(k, timer, raws)
+        if self._late_reports and self.node.name == "plant":
+            self._decide(k, timer, None)
+
+    def _on_ctl(self, k: int, timer: PeriodicTimer, raws: list):
+        for ev in self._ctl_events(raws):
             kind, frm = ev.get("kind"), ev.get("from")
             if frm not in NAMES or frm == self.node.name:
                 continue
@@ -503,8 +520,6 @@ class ProcessRunner:
                                       float(ev["stall_ms"]), bool(ev["fail"]), ev.get("why", ""))
             except (KeyError, TypeError, ValueError):
                 continue
-        if self.node.name == "plant" and self._late_reports:
-            self._decide(k, timer, None)
 
     def _decide(self, k: int, timer: PeriodicTimer, own) -> bool:
         """The plant (the emulation's clock) decides whether the late reports it holds (and
@@ -566,23 +581,30 @@ class ProcessRunner:
         timer.epoch_ns += shift
         self._epoch += shift
 
-    def _defer_watchdogs(self, k, timer, watch, needed, inputs, ages):
-        """Real time: an input is about to reach its watchdog's age.  Before the watchdog acts,
-        find out whether its producer is frozen by a stall of part of the host (then emulated
-        time pauses and the watchdog must not act) - wait, up to DEFER_NS, until the producer
-        is back (its messages arrive again and the schedule has caught up), or it was judged
-        late alone, or it is gone.  Returns the ages now; records what was waited for."""
-        wd = self.node.watchdogs()
-        now = monotonic_ns()
-        # only a producer that has gone silent on the wire (not messages lost by the emulated
-        # channel, which must trip the watchdog on time)
-        due = [l for l, tmo in wd.items() if tmo and ages.get(l, 0) >= tmo and self._armed.get(l, True)
-               and now - self.inputs[l].last_arrival_ns > (tmo // 2) * self.period_ns]
+    def _watchdogs_due(self, wd: dict, ages: dict) -> list:
+        """Real time, every tick of a node with latched watchdogs (``wd``: its
+        ``watchdogs()``): the inputs whose age has just reached their watchdog's timeout while
+        their producer is silent on the wire (not messages lost by the emulated channel,
+        which must trip the watchdog on time); and each watchdog is re-armed while its input
+        is below the timeout."""
+        due = []
+        armed = self._armed
         for l, tmo in wd.items():
             if tmo and l in ages:
-                self._armed[l] = ages[l] < tmo
-        if not due:
-            return
+                age = ages[l]
+                if age >= tmo and armed.get(l, True) and (
+                        monotonic_ns() - self.inputs[l].last_arrival_ns > (tmo // 2) * self.period_ns):
+                    due.append(l)
+                armed[l] = age < tmo
+        return due
+
+    def _defer_watchdogs(self, k, timer, watch, needed, inputs, ages, wd, due):
+        """Real time: the inputs ``due`` (``_watchdogs_due``) are about to reach their
+        watchdog's age.  Before the watchdog acts, find out whether its producer is frozen by
+        a stall of part of the host (then emulated time pauses and the watchdog must not act)
+        - wait, up to DEFER_NS, until the producer is back (its messages arrive again and the
+        schedule has caught up), or it was judged late alone, or it is gone.  Updates
+        ``inputs`` and ``ages``; records what was waited for."""
         t0 = monotonic_ns()
         n0 = len(self._shifts_applied)
         lone0 = {PEERS[l]: self._lone.get(PEERS[l]) for l in due}
@@ -743,7 +765,14 @@ class ProcessRunner:
             for inp in self.inputs.values():
                 inp.clock_tick = lambda: (monotonic_ns() - self._epoch) // per
         pc = time.perf_counter_ns
-        status_t = time.monotonic()
+        status_ns = monotonic_ns()
+        # what every tick uses, looked up once
+        per, last = self.period_ns, node.last
+        node_needed, node_tick, node_watchdogs = node.needed, node.tick, node.watchdogs
+        in_by_link = self.inputs
+        in_pairs = [(link, self.inputs[link]) for link in in_links]
+        pubs = {link: (pub, codec.encode) for link, (pub, codec) in self.pubs.items()}
+        rec_append, trec_append = rec.append, trec.append
         worst_late = 0
         t_start = time.perf_counter()
         error = None
@@ -761,14 +790,16 @@ class ProcessRunner:
                 timer.wait(node.first)
             t_start = time.perf_counter()       # the run's wall time starts at the epoch
             cpu0 = (time.thread_time_ns(), resource.getrusage(resource.RUSAGE_SELF), k)
-            for k in range(node.first, node.last + 1):
-                late = timer.wait(k) if realtime else 0
+            for k in range(node.first, last + 1):
                 if realtime:
+                    late = timer.wait(k)
                     self._poll_ctl(k, timer)         # the plant's stall decisions (and reports)
                     if self._stall_error:
                         raise RunError(self._stall_error)
                     if k % 8 == 0:
                         self._steal_sample()
+                else:
+                    late = 0
                 if late >= stall_ns and k > node.first:
                     # checked once per episode: while a process catches up after a lone
                     # late wake-up, its next ticks are late too, and are not stalls
@@ -781,17 +812,17 @@ class ProcessRunner:
                 t0 = pc()
                 ages = {}
                 inputs = {}
-                needed = node.needed(k)
-                for link, stamp in needed.items():
-                    inp = self.inputs[link]
-                    if realtime:
-                        inputs[link], ages[link] = inp.freshest(k, stamp)
-                    else:
-                        inputs[link], ages[link] = inp.wait_for(k, stamp, watch)
-                if realtime and ages:
-                    self._defer_watchdogs(k, timer, watch, needed, inputs, ages)
+                needed = node_needed(k)
+                if realtime:
+                    for link, stamp in needed.items():
+                        inputs[link], ages[link] = in_by_link[link].freshest(k, stamp)
+                    if ages and (wd := node_watchdogs()) and (due := self._watchdogs_due(wd, ages)):
+                        self._defer_watchdogs(k, timer, watch, needed, inputs, ages, wd, due)
+                else:
+                    for link, stamp in needed.items():
+                        inputs[link], ages[link] = in_by_link[link].wait_for(k, stamp, watch)
                 t1 = pc()
-                outs, row = node.tick(k, inputs, ages)
+                outs, row = node_tick(k, inputs, ages)
                 now = monotonic_ns()
                 # overrun policy (real time): a tick computed after the next tick's deadline
                 # is not published - its receivers have moved past it (latest-value links),
@@ -801,8 +832,8 @@ class ProcessRunner:
                 # ... but at most one period without any message: while it catches up, the
                 # tick computed when a period has passed since the last publication goes out,
                 # so its peers keep hearing from it (no burst: one message per period)
-                skip = (realtime and k < node.last and now >= timer.deadline_ns(k + 1)
-                        and now - last_pub < self.period_ns)
+                skip = (realtime and k < last and now >= timer.epoch_ns + (k + 1) * per
+                        and now - last_pub < per)
                 if skip:
                     missed += 1
                     ev = self.events[-1] if self.events else None
@@ -814,23 +845,24 @@ class ProcessRunner:
                 else:
                     last_pub = now
                     for link, vals in outs.items():
-                        pub, codec = self.pubs[link]
-                        pub(codec.encode(k, seq, now, vals))
+                        pub, encode = pubs[link]
+                        pub(encode(k, seq, now, vals))
                 seq += 1
                 if row is not None:
-                    rec.append(row)
-                t2 = pc()
-                comp = t2 - t1
-                worst_late = max(worst_late, late)
-                # one timing row per record row, on the record's tick (the plant's and the
-                # master's process tick k writes record row k-1; their tick 0 only publishes)
-                if row is not None:
-                    trec.append((row[0], row[1], late / 1e3, (t1 - t0) / 1e3, comp / 1e3, float(skip))
-                                + tuple(float(ages.get(l, -1)) for l in in_links) + tuple(
-                        self.inputs[l].used_latency_us if l in ages else float("nan") for l in in_links))
-                if time.monotonic() - status_t > STATUS_EVERY_S:
-                    status_t = time.monotonic()
-
+                    rec_append(row)
+                    t2 = pc()
+                    # one timing row per record row, on the record's tick (the plant's and the
+                    # master's process tick k writes record row k-1; their tick 0 only publishes)
+                    trow = [row[0], row[1], late / 1e3, (t1 - t0) / 1e3, (t2 - t1) / 1e3, float(skip)]
+                    for link in in_links:
+                        trow.append(float(ages[link]) if link in ages else -1.0)
+                    for link, inp in in_pairs:
+                        trow.append(inp.used_latency_us if link in ages else _NAN)
+                    trec_append(trow)
+                if late > worst_late:
+                    worst_late = late
+                if now - status_ns > STATUS_EVERY_NS:
+                    status_ns = now
                     el = time.perf_counter() - t_start
                     self._ctl("status", tick=k, ticks=node.last + 1, rtf=(k * dt) / el if el > 0 else 0.0,
                               worst_late_us=worst_late / 1e3)

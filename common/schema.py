@@ -13,6 +13,7 @@ status) are small JSON documents on their own keys and carry no tick.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -22,6 +23,7 @@ from typing import NamedTuple
 SCHEMA_VERSION = 2
 _HEADER = "<HBBQqIq"
 HEADER_SIZE = struct.calcsize(_HEADER)
+_isfinite = math.isfinite
 
 
 class DecodeError(ValueError):
@@ -221,41 +223,68 @@ class Decoded(NamedTuple):
 
 
 class Codec:
-    """Encoder/decoder of one message type for one run."""
+    """Encoder/decoder of one message type for one run.
+
+    Both run once per message at 1 kHz on the tick thread: the header's constant part is
+    packed by a bound ``partial``, a message is unpacked in one call, and only one that
+    fails a check is examined again (to name the reason and the field)."""
 
     def __init__(self, mtype: MessageType, run_id: str):
         self.t = mtype
         self.run = run_hash(run_id)
-        self.st = struct.Struct(_HEADER + "d" * len(mtype.fields))
+        n = len(mtype.fields)
+        self.st = struct.Struct(_HEADER + "d" * n)
         self.size = self.st.size
-        self._payload = struct.Struct("<" + "d" * len(mtype.fields))
+        self._n = n
+        # the header's constant part is bound once: pack(tick, seq, send_ns, *values)
+        self._pack = functools.partial(self.st.pack, SCHEMA_VERSION, mtype.code, 0, self.run)
+        self._unpack = self.st.unpack_from
+        self._code, self._bounds = mtype.code, mtype.bounds
 
     def encode(self, tick: int, seq: int, send_ns: int, values) -> bytes:
+        if len(values) != self._n or not all(map(_isfinite, values)):
+            self._refuse(values)
+        return self._pack(tick, seq & 0xFFFFFFFF, send_ns, *values)
+
+    def _refuse(self, values):
         if len(values) != len(self.t.fields):
             raise ValueError(f"{self.t.name}: {len(values)} values for {len(self.t.fields)} fields")
         for v, f in zip(values, self.t.fields):
             if not math.isfinite(v):
                 raise ValueError(f"{self.t.name}.{f}: refusing to send non-finite value {v!r}")
-        return self.st.pack(SCHEMA_VERSION, self.t.code, 0, self.run, tick, seq & 0xFFFFFFFF,
-                            send_ns, *values)
 
     def decode(self, buf: bytes) -> Decoded:
+        m = self.unpack(buf)
+        return Decoded(m[4], m[5], m[6], m[7:])
+
+    def unpack(self, buf: bytes) -> tuple:
+        """``decode`` without the named tuple (the receiver's hot path): the checked message
+        as one flat tuple, the header's fields in wire order (version, type, flags, run
+        hash, tick, sequence number, send time) then the values (``[7:]``)."""
         if len(buf) != self.size:
             raise DecodeError("size", f"{self.t.name}: {len(buf)} bytes, expected {self.size}")
-        ver, code, _flags, run, tick, seq, send_ns = struct.unpack_from(_HEADER, buf)
+        m = self._unpack(buf)                      # header and values in one call
+        if m[0] != SCHEMA_VERSION or m[1] != self._code or m[3] != self.run:
+            self._reject(m)
+        for v, b in zip(m[7:], self._bounds):
+            if not -b <= v <= b:                   # also false for NaN
+                self._reject(m)
+        return m
+
+    def _reject(self, m):
+        """Raise the ``DecodeError`` of an unpacked message that failed a check."""
+        ver, code, _flags, run = m[:4]
         if ver != SCHEMA_VERSION:
             raise DecodeError("version", f"{self.t.name}: schema version {ver}, expected {SCHEMA_VERSION}")
         if code != self.t.code:
             raise DecodeError("type", f"message type {code} on a {self.t.name} link")
         if run != self.run:
             raise DecodeError("run_id", f"{self.t.name}: message of another run")
-        vals = self._payload.unpack_from(buf, HEADER_SIZE)
-        for v, b, f in zip(vals, self.t.bounds, self.t.fields):
+        for v, b, f in zip(m[7:], self.t.bounds, self.t.fields):
             if not -b <= v <= b:          # also false for NaN
                 if math.isfinite(v):
                     raise DecodeError("range", f"{self.t.name}.{f} = {v!r} outside +-{b:g}")
                 raise DecodeError("non_finite", f"{self.t.name}.{f} = {v!r}")
-        return Decoded(tick, seq, send_ns, vals)
 
 
 def encode_control(kind: str, sender: str, run_id: str, **fields) -> bytes:

@@ -108,8 +108,11 @@ class SlaveNode(Node):
             vmax = sf.speed_max_rad_s
             if fb.lambda_hat > sf.contact_force_max_n:
                 self.stopped = f"contact force estimate {fb.lambda_hat:.1f} N > {sf.contact_force_max_n:g} N"
-            elif not all(-vmax <= w <= vmax for w in self.state.obs.q2hat):
-                self.stopped = f"joint speed estimate above {vmax:g} rad/s"
+            else:
+                for w in self.state.obs.q2hat:
+                    if not -vmax <= w <= vmax:
+                        self.stopped = f"joint speed estimate above {vmax:g} rad/s"
+                        break
         tau = clamp_torque(tau, sf.tau_max_nm)
         fbv = fb.values()
         outs = {self._fb: fbv}

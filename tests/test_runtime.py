@@ -249,3 +249,44 @@ def test_warm_up_leaves_the_node_and_its_links_untouched(name):
     for k in range(warm.first, warm.first + 20):
         assert warm.tick(k, inputs, ages) == cold.tick(k, inputs, ages)
 
+
+
+def test_a_stamp_too_far_ahead_is_rejected_against_the_later_of_loop_and_wall_clock():
+    """A message stamped beyond the loop's tick + max_lead is "future" unless the wall
+    clock's tick (real time, ``clock_tick``) is far enough on to allow it; the wall clock is
+    consulted only for such a stamp, and within the lead nothing is rejected."""
+    n = _fields()
+    inp = _input(_FakeSub([]))
+    calls = []
+    inp.k_now = 5
+    inp.clock_tick = lambda: calls.append(1) or 20
+    inp._accept(_cmd(15, (1.0,) * n), monotonic_ns())        # 5 + 10: within the loop's lead
+    assert inp.received == 1 and not calls
+    inp._accept(_cmd(30, (1.0,) * n), monotonic_ns())        # 20 + 10: the wall clock allows it
+    assert inp.received == 2 and calls and inp.rejected["future"] == 0
+    inp._accept(_cmd(31, (1.0,) * n), monotonic_ns())        # beyond both
+    assert inp.received == 2 and inp.rejected["future"] == 1
+    inp.clock_tick = lambda: 0                               # a clock behind the loop: the loop's tick counts
+    inp._accept(_cmd(16, (1.0,) * n), monotonic_ns())
+    assert inp.rejected["future"] == 2
+    inp.clock_tick = None                                    # lock-step: the loop's tick alone
+    inp._accept(_cmd(29, (1.0,) * n), monotonic_ns())
+    assert inp.rejected["future"] == 3
+
+
+def test_a_latched_watchdog_is_due_once_per_trip_and_only_with_its_producer_silent():
+    """``_watchdogs_due``: an input is due when its age reaches the timeout, its watchdog is
+    armed (the age was below the timeout on the tick before) and its producer has sent
+    nothing for half the timeout; the watchdog re-arms once the age is below it again."""
+    per = 1_000_000
+    inp = SimpleNamespace(last_arrival_ns=monotonic_ns() - 100 * per)     # silent for 100 ticks
+    r = SimpleNamespace(_armed={}, inputs={"joint_command": inp}, period_ns=per)
+    due = lambda ages, wd={"joint_command": 20}: runtime.ProcessRunner._watchdogs_due(r, wd, ages)
+    assert due({"joint_command": 19}) == [] and r._armed == {"joint_command": True}
+    assert due({"joint_command": 20}) == ["joint_command"]
+    assert due({"joint_command": 21}) == []                  # tripped: not again
+    assert due({"joint_command": 0}) == [] and r._armed["joint_command"]
+    assert due({}) == [] and due({"joint_command": 50}, {"joint_command": 0}) == []
+    inp.last_arrival_ns = monotonic_ns()                     # sending (messages lost): acts on time
+    assert due({"joint_command": 20}) == []
+    assert not r._armed["joint_command"]

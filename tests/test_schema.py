@@ -210,3 +210,33 @@ def test_records_round_trip_through_the_codec(rec, mt):
     vals = _values(mt, 0.25)
     got = codec.decode(codec.encode(5, 5, 0, rec.from_values(vals).values()))
     assert got.values == vals and rec.from_values(got.values).values() == vals
+
+
+_wire_floats = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from(
+    [0.0, -0.0, 1.0 + 1e-9, 1.0 + 2e-9, 100.0, 100.00000000000001, 1e3, 1e5, 1e6, 1e7])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(CODECS), st.data())
+def test_schema_decode_accepts_exactly_the_values_within_every_bound(codec, data):
+    """The value checks (done for all fields at once) against the rule field by field: a
+    message is accepted iff every value is within +-its bound, else rejected with the first
+    failing field's reason; encode refuses exactly the messages with a non-finite value."""
+    t = codec.t
+    vals = tuple(data.draw(_wire_floats) for _ in t.fields)
+    bad = [(f, v) for f, v, b in zip(t.fields, vals, t.bounds) if not -b <= v <= b]
+    buf = _raw(codec, vals)
+    if not bad:
+        assert codec.decode(buf) == schema.Decoded(7, 3, 11, vals)
+        assert codec.unpack(buf)[7:] == vals
+    else:
+        with pytest.raises(schema.DecodeError) as e:
+            codec.decode(buf)
+        f, v = bad[0]
+        assert e.value.reason == ("range" if math.isfinite(v) else "non_finite")
+        assert f"{t.name}.{f} " in str(e.value)
+    if all(math.isfinite(v) for v in vals):
+        assert codec.encode(7, 3, 11, vals) == buf
+    else:
+        with pytest.raises(ValueError, match="non-finite"):
+            codec.encode(7, 3, 11, vals)
