@@ -3,7 +3,7 @@ distributed cluster (``pip install -e '.[cluster]'``; the scheduler and the work
 started by hand, e.g. ``dask scheduler`` and ``dask worker ADDRESS``, on machines that have
 the project installed).
 
-Each cell is one task, ``run_cell``: the in-process reference run (``study.run_one``) in a
+Each cell is one task, ``run_cell``: the in-process reference run (``cellrun.run_one``) in a
 temporary directory of the worker's, returning the result and the files of its run directory;
 the client writes them where the local path writes them, so the sweep directory is the same
 whichever ran it.  A task that raised, or whose workers died (Dask's ``KilledWorker``), is
@@ -29,7 +29,7 @@ class ClusterError(RuntimeError):
 def run_cell(sc_dict: dict, keep_records: bool = False,
              mode: str = "reference") -> tuple[dict, dict[str, bytes]]:
     """On a worker: ``run_one`` of the scenario; (its result, {path in the run dir: bytes})."""
-    from .study import run_one
+    from .cellrun import run_one
     tmp = Path(tempfile.mkdtemp(prefix="teleop-cell-"))
     try:
         run = tmp / "run"

@@ -9,7 +9,7 @@ cell.  Values are read as TOML values (``5``, ``0.1``, ``true``, ``"wave"`` or b
 ``wave``).  The grid is the product of the ``--set`` options and ``--seeds N`` (seed s sets
 ``channel.<link>.seed`` of every link to s: it matters only with an emulated channel).  Every
 cell's scenario is built and validated before anything runs, so a bad key or value fails at
-once, naming it.  Each cell is ``harness.study.run_one`` (the study's metrics, checks and
+once, naming it.  Each cell is ``harness.cellrun.run_one`` (the study's metrics, checks and
 status) in ``DIR/cells/<id>/``; a cell whose ``result.json`` exists is skipped, so an
 interrupted sweep resumes where it stopped; a finished cell that is not the one asked for
 now (its scenario, kept in ``cell.json``, differs, e.g. another ``--ticks``, or it ran in
@@ -44,11 +44,11 @@ from pathlib import Path
 from common.config import DEFAULT_SCENARIO
 
 from . import cluster as _cluster
-from .study import MODES, TIMING_KEYS
+from .cellrun import MODES, TIMING_KEYS
 
 COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
            "channel_energy_min_j")
-# --mode realtime adds the run's verdict and its timing (study.timing_quality)
+# --mode realtime adds the run's verdict and its timing (cellrun.timing_quality)
 REALTIME_COLUMNS = TIMING_KEYS
 CHANNEL_LINKS = ("plant_to_slave", "slave_to_plant", "master_to_slave", "slave_to_master")
 
@@ -224,13 +224,13 @@ def run_cells(cells: list[dict], out, meta: dict, jobs: int = 1, progress: bool 
               desc: str = "teleop sweep", describe=None) -> dict:
     """The sweep's machinery for any list of cells ({"params": {column: value}, "seed": s,
     "scenario": dict, optional "name"}, e.g. ``grid``'s, or a preset's explicit cells): each
-    cell ``study.run_one`` in ``out/cells/<id>/`` unless its ``result.json`` is there (a
+    cell ``cellrun.run_one`` in ``out/cells/<id>/`` unless its ``result.json`` is there (a
     finished cell that is not the one asked for now: a SweepError before anything runs),
     locally in ``jobs`` processes or on the Dask scheduler at ``cluster``; then
     ``sweep.json`` (``meta`` under "sweep", with the keys and the mode), ``sweep.csv``,
     ``sweep.md`` and ``sweep.parquet``, one row per cell in the order of ``cells``.
     ``describe(cell, result)``: a line to print above the progress bar as each cell ends."""
-    from .study import run_many
+    from .cellrun import run_many
     out = Path(out)
     ids = [cell_id(i, c) for i, c in enumerate(cells)]
     dup = sorted({i for i in ids if ids.count(i) > 1})

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from harness import study
+from harness import cellrun, study
 
 TICKS = 1200
 
@@ -75,12 +75,12 @@ def test_classify():
     ok_checks = {"finite": True, "protective_stop": False, "first_contact_lost_tick": None}
     good = {"force_err_max_n": 2.0, "contact_lost_ticks": 0, "pos_err_rms_mm": 0.05,
             "force_err_rms_n": 0.2, "transparency_err_rms_n": 0.1}
-    assert study.classify(good, ok_checks, None)[0] == "ok"
-    assert study.classify({**good, "force_err_rms_n": 0.6}, ok_checks, None)[0] == "degraded"
-    assert study.classify({**good, "contact_lost_ticks": 3}, ok_checks, None)[0] == "lost_contact"
-    assert study.classify({**good, "force_err_max_n": 500.0}, ok_checks, None)[0] == "diverged"
-    assert study.classify(good, {**ok_checks, "finite": False, "first_nonfinite_tick": 9}, None)[0] == "diverged"
-    assert study.classify(None, None, "ValueError: math domain error")[0] == "diverged"
+    assert cellrun.classify(good, ok_checks, None)[0] == "ok"
+    assert cellrun.classify({**good, "force_err_rms_n": 0.6}, ok_checks, None)[0] == "degraded"
+    assert cellrun.classify({**good, "contact_lost_ticks": 3}, ok_checks, None)[0] == "lost_contact"
+    assert cellrun.classify({**good, "force_err_max_n": 500.0}, ok_checks, None)[0] == "diverged"
+    assert cellrun.classify(good, {**ok_checks, "finite": False, "first_nonfinite_tick": 9}, None)[0] == "diverged"
+    assert cellrun.classify(None, None, "ValueError: math domain error")[0] == "diverged"
 
 
 def test_argument_parsing():
@@ -186,7 +186,7 @@ def test_the_study_is_a_preset_of_the_sweep_its_rows_those_of_run_one(tmp_path):
         sch = row["scheme"]
         sc = study.scenario_for(base, "ideal" if sch == "paper" else base.master.kind, row["delay_ticks"],
                                 0.1, 1, sch, "measured")
-        direct = study.run_one(config.to_dict(sc), str(tmp_path / "direct" / f"{sch}{row['delay_ticks']}"))
+        direct = cellrun.run_one(config.to_dict(sc), str(tmp_path / "direct" / f"{sch}{row['delay_ticks']}"))
         m = direct["metrics"]
         assert row == {"scheme": sch, "master": "ideal" if sch == "paper" else None,
                        "label": None if sch == "paper" else "direct-measured",
@@ -203,8 +203,8 @@ def test_a_study_run_again_skips_its_finished_runs(tmp_path, monkeypatch):
     out = tmp_path / "s"
     a = _short_study(out, delays=[0, 3, 6])
     ran = []
-    real = study.run_one
-    monkeypatch.setattr(study, "run_one", lambda sc, d, *a, **k: ran.append(d) or real(sc, d, *a, **k))
+    real = cellrun.run_one
+    monkeypatch.setattr(cellrun, "run_one", lambda sc, d, *a, **k: ran.append(d) or real(sc, d, *a, **k))
     b = _short_study(out, delays=[0, 3, 6])
     assert ran == [] and (b["ran"], b["skipped"]) == (0, 3) and b["rows"] == a["rows"]
     gone = out / a["runs"][1]["run_dir"]
@@ -221,14 +221,14 @@ def test_an_interrupted_study_resumes(tmp_path, monkeypatch):
     """A run that kills the study (here: run_one raising; a killed worker or ^C alike) leaves the
     finished cells; the study run again runs the rest only and writes the same study."""
     out = tmp_path / "s"
-    real, ran = study.run_one, []
+    real, ran = cellrun.run_one, []
 
     def dies_second(sc, d, *a, **k):
         ran.append(d)
         if len(ran) == 2:
             raise RuntimeError("the second run was killed")
         return real(sc, d, *a, **k)
-    monkeypatch.setattr(study, "run_one", dies_second)
+    monkeypatch.setattr(cellrun, "run_one", dies_second)
     with pytest.raises(RuntimeError, match="killed"):
         _short_study(out, delays=[0, 3, 6])
     assert not (out / "study.json").exists()
@@ -247,7 +247,7 @@ def test_a_changed_study_into_a_finished_directory_is_refused(tmp_path, monkeypa
     out = tmp_path / "s"
     _short_study(out, delays=[2])
     before = {p: p.read_text() for p in out.rglob("*.json")}
-    monkeypatch.setattr(study, "run_one", lambda *a, **k: pytest.fail("ran a cell"))
+    monkeypatch.setattr(cellrun, "run_one", lambda *a, **k: pytest.fail("ran a cell"))
     with pytest.raises(ValueError, match=f"--out .*not the one asked for now .*{words}.*new --out"):
         _short_study(out, delays=[2], **change)
     assert {p: p.read_text() for p in out.rglob("*.json")} == before
@@ -264,7 +264,7 @@ def test_bad_study_arguments_fail_before_anything_runs(argv, key, tmp_path, monk
     p = argparse.ArgumentParser()
     p.add_argument("what")
     study.add_arguments(p)
-    monkeypatch.setattr(study, "run_one", lambda *a, **k: pytest.fail("ran a cell"))
+    monkeypatch.setattr(cellrun, "run_one", lambda *a, **k: pytest.fail("ran a cell"))
     with pytest.raises(ValueError, match=key):
         study.main(p.parse_args(argv + ["--out", str(tmp_path / "s"), "--quiet", "--ticks", "50"]))
     assert not (tmp_path / "s").exists()
