@@ -573,10 +573,6 @@ class Scenario(_S, kw_only=True):
                   f"master and slave arms need the same number of joints ({n})")
         if self.plant.engine == "mujoco":
             sf = self.surface
-            _need(sf.kind != "sphere" or sf.side == "outside", "plant.engine",
-                  'the MuJoCo plant models a plane, a circle or an ellipse (either side) for a '
-                  'planar arm, and a 3-D plane, a cylinder (either side) or a sphere with '
-                  'side = "outside"')
             if sf.side == "outside" and sf.kind in ("circle", "ellipse", "sphere", "cylinder"):
                 a, b = (sf.semi_axes_m if sf.kind == "ellipse" else (sf.radius_m,) * 2)
                 rho = min(a * a / b, b * b / a)        # the smallest radius of curvature

@@ -8,7 +8,9 @@ frame is a body, joint limits off and joint damping ``friction_nms`` (the built-
 has neither limits nor other friction), gravity along -z; the tip sphere at the tip frame
 (plus ``tip_offset_m``) and the surface -- a 3-D plane, a sphere or a cylinder, shrunk by the
 tip radius, or for a cylinder with the tip inside the circle's wall of boxes (below) in a
-static body along the axis -- are the only geoms.  A planar arm (``mjcf``): one hinge about z per link, each body with the scenario's mass, centre of mass and central inertia
+static body along the axis, or for a sphere with the tip inside a plane on a mocap body put
+before every step tangent to the sphere grown by the tip radius where it is nearest the tip
+(``_place_proxy``: MuJoCo has no concave collider) -- are the only geoms.  A planar arm (``mjcf``): one hinge about z per link, each body with the scenario's mass, centre of mass and central inertia
 (``izz = I_a``), joint damping ``d_a`` (the viscous friction D), gravity along -y; a small
 sphere of radius ``tip_radius_m`` at the tip is the only geom that collides, with a static
 geom for the surface: the circle as a vertical cylinder of radius ``r - tip_radius`` (so the
@@ -226,9 +228,16 @@ def urdf_model(cfg, surface, dt: float, timeconst: float, dampratio: float, tip_
             for i, (x, y, psi, t, h) in enumerate(wall_boxes(ring, r)):
                 collider(wall, f"surface{i}", G.mjGEOM_BOX, [t, h, 10.0], [x, y, 0.0],
                          quat=[math.cos(0.5 * psi), 0.0, 0.0, math.sin(0.5 * psi)])
+    elif kind == "Sphere":
+        # the tip inside: MuJoCo has no concave collider, so the surface is the tangent plane
+        # of the outer parallel sphere (radius R + r) on a mocap body, put before every step
+        # where that sphere is nearest the tip (MujocoPlant._place_proxy)
+        proxy = spec.worldbody.add_body()
+        proxy.name, proxy.mocap = "surface_proxy", True
+        collider(proxy, "surface", G.mjGEOM_PLANE, [0.0, 0.0, 1.0], [0.0, 0.0, 0.0])
     else:
-        raise ValueError(f"plant.engine: the MuJoCo plant models a 3-D plane, a sphere with the "
-                         f"tip outside or a cylinder, not this {kind.lower()}")
+        raise ValueError(f"plant.engine: the MuJoCo plant models a 3-D plane, a sphere or a "
+                         f"cylinder, not this {kind.lower()}")
     return spec.compile()
 
 
@@ -253,6 +262,10 @@ class MujocoPlant(ContactPlant):
         self._tip_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "tip")
         self._site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tip")
         self._f6 = np.zeros(6)
+        body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "surface_proxy")
+        # the sphere with the tip inside: (mocap index, centre, R + tip radius) of its proxy
+        self._proxy = None if body < 0 else (int(self.model.body_mocapid[body]), surface.c,
+                                             surface.r + float(self.model.geom_size[self._tip_id][0]))
 
     @classmethod
     def from_scenario(cls, sc):
@@ -289,6 +302,21 @@ class MujocoPlant(ContactPlant):
         lam = float(np.linalg.norm(res))
         return (lam, res / lam) if lam > 0.0 else found[0]
 
+    def _place_proxy(self):
+        """The sphere with the tip inside, at mjData's qpos: its proxy plane tangent to the
+        outer parallel sphere (centre c, radius R + r) at c + (R + r) u, u the unit direction
+        from c to the tip's centre, the plane's normal -u (to the centre).  The tip sphere's
+        distance from that plane is R - |x - c|, the rigid surface's signed distance, and its
+        contact normal is the sphere's at the tip: what a concave sphere collider would
+        give at this state (docs/plants.md "The sphere with the tip inside")."""
+        mj, d = self._mj, self.data
+        i, c, rr = self._proxy
+        mj.mj_kinematics(self.model, d)
+        u = d.site_xpos[self._site] - c
+        u /= np.linalg.norm(u)
+        d.mocap_pos[i] = c + rr * u
+        mj.mju_quatZ2Vec(d.mocap_quat[i], -u)
+
     def step(self, st: MujocoState, tau):
         """Advance one tick with ``tau`` held; returns (state at k+1, truth at k)."""
         d = self.data
@@ -297,6 +325,8 @@ class MujocoPlant(ContactPlant):
         d.qacc_warmstart[:] = st.warm
         d.qfrc_applied[:] = tau
         d.time = 0.0
+        if self._proxy is not None:
+            self._place_proxy()
         self._mj.mj_step(self.model, d)      # forward dynamics at the tick's start, then Euler
         x = tuple(float(v) for v in d.site_xpos[self._site][:self.dim])
         phi, grad, _ = self.surf.evaln(np.array(x))

@@ -1,7 +1,8 @@
 """The MuJoCo plant's faceted surfaces (``plant_proc.mujoco_plant``, docs/plants.md "Curves
 from facets"): the ellipse with the tip outside (a convex polygonal double pyramid) and the
 circle and the ellipse with the tip inside (a wall of boxes), against the built-in rigid plant
-and the exact curves."""
+and the exact curves; and the sphere with the tip inside (a tangent plane on a mocap body,
+docs/plants.md "The sphere with the tip inside")."""
 from __future__ import annotations
 
 import math
@@ -181,13 +182,135 @@ def test_reference_run_keeps_contact_and_tracks_the_builtin_plant(name, ticks, t
     assert np.abs(a["lambda_s_n"] - r["lambda_s_n"])[1000:].max() < 0.3
 
 
-def test_the_sphere_inside_is_rejected_naming_the_engine():
-    d = config.to_dict(config.load(SCENARIOS / "panda_mujoco.toml"))
-    d["surface"] = {"kind": "sphere", "center_m": [0.45, -0.1, 0.05], "radius_m": 0.3, "side": "inside"}
-    with pytest.raises((msgspec.ValidationError, ValueError)) as e:
-        msgspec.convert(d, type=config.Scenario)
-    msg = str(e.value)
-    assert "plant.engine" in msg and "ellipse" in msg and "outside" in msg, msg
+# --------------------------------------------------------------------- the sphere, tip inside
+def test_the_sphere_inside_is_accepted_and_other_invalid_plants_refused():
+    """The bowl on MuJoCo is a scenario (its surface a plane on a mocap body, the proxy);
+    what the MuJoCo plant cannot take is still refused naming the key."""
+    import mujoco
+    sc = config.load(SCENARIOS / "panda_bowl_mujoco.toml")
+    assert (sc.plant.engine, sc.surface.kind, sc.surface.side) == ("mujoco", "sphere", "inside")
+    p = MujocoPlant.from_scenario(sc)
+    gid = mujoco.mj_name2id(p.model, mujoco.mjtObj.mjOBJ_GEOM, "surface")
+    assert int(p.model.geom_type[gid]) == int(mujoco.mjtGeom.mjGEOM_PLANE)
+    assert p.model.body_mocapid[p.model.geom_bodyid[gid]] >= 0 and p.model.ngeom == 2
+    d = config.to_dict(sc)
+    for key, change in (("plant.contact_timeconst_s", {"contact_timeconst_s": 0.001}),
+                        ("substeps", {"substeps": 2}),
+                        ("plant.tip_radius_m", {"tip_radius_m": 0.3})):
+        d2 = config.to_dict(sc)
+        d2["plant"].update(change)
+        if key == "plant.tip_radius_m":            # a tip as large as the sphere: outside only
+            d2["surface"]["side"] = "outside"
+            d2["surface"]["center_m"] = [0.5, 0.0, 0.05]
+        with pytest.raises((msgspec.ValidationError, ValueError)) as e:
+            msgspec.convert(d2, type=config.Scenario)
+        assert key in str(e.value), (key, str(e.value))
+    d["plant"]["tip_radius_m"] = 0.3                 # inside, the parallel sphere R + r exists
+    msgspec.convert(d, type=config.Scenario)
+
+
+def bowl_plants():
+    """The MuJoCo plant of scenarios/panda_bowl_mujoco.toml and the rigid plant of
+    panda_bowl.toml, and the scenario's initial joints (the tip at the bowl's lowest point)."""
+    from common.initial import initial_conditions
+    from plant_proc.engine import make_plant
+    sc = config.load(SCENARIOS / "panda_bowl_mujoco.toml")
+    return (MujocoPlant.from_scenario(sc), make_plant(config.load(SCENARIOS / "panda_bowl.toml")),
+            np.array(initial_conditions(sc).q0, dtype=float))
+
+
+def inward(surf, x) -> np.ndarray:
+    """The sphere's unit normal at x towards its centre (the free side, tip inside)."""
+    u = surf.c - np.asarray(x, dtype=float)
+    return u / np.linalg.norm(u)
+
+
+def test_bowl_contact_normal_and_depth_are_the_spheres():
+    """The Panda at its start pose, the bowl's centre moved so that the tip's centre is 5 um
+    beyond the sphere in 8 directions: the proxy's contact has the sphere's inward normal
+    at the tip to 1e-12 rad and the penetration 5 um to 1e-12 m (seen: 1.3e-15 and 4e-16;
+    the proxy's plane is tangent to the parallel sphere at the radial line through the tip,
+    MuJoCo's sphere-plane collider is exact in float64)."""
+    from common.surface import make_surface
+    from plant_proc.mujoco_plant import urdf_model
+    m, _, q = bowl_plants()
+    sc = config.load(SCENARIOS / "panda_bowl_mujoco.toml")
+    x = np.array(m.arm.fk(q))
+    R, delta, args = 0.3, 5e-6, (sc.run.period_s, 0.002, 1.0, TIP_R)
+    for k in range(8):
+        th, el = 2.0 * math.pi * k / 8 + 0.01, -0.3 + 0.15 * k      # around and up the bowl
+        out = np.array((math.cos(el) * math.cos(th), math.cos(el) * math.sin(th), math.sin(el)))
+        surf = make_surface("sphere", center_m=tuple(x - (R + delta) * out), radius_m=R, side="inside")
+        p = MujocoPlant(m.arm, surf, *args, 0, urdf_model(sc.arm, surf, *args))
+        p.model.opt.gravity[:] = 0.0
+        p.data.qpos[:], p.data.qvel[:] = q, 0.0
+        p._place_proxy()
+        p._mj.mj_forward(p.model, p.data)
+        f, nrm = p._tip_contact()
+        assert f > 0.0 and p.data.ncon == 1
+        assert float(np.linalg.norm(nrm + out)) < 1e-12, (k, nrm, -out)
+        assert abs(-p.data.contact[0].dist - delta) < 1e-12
+        assert surf.phi(p.data.site_xpos[p._site]) == pytest.approx(-delta, abs=1e-15)
+
+
+def test_bowl_static_contact_force_equals_the_builtin_plants():
+    """A 20 N push into the bowl's wall at its lowest point for 0.3 s, the Panda's gravity
+    compensated, a damped spring holding the tip's tangential motion and a damped spring
+    holding the null space: the rigid plant holds the tip with lambda = 20 N.  At rest the
+    contact's force balances the push and the spring, J^T (lambda n - f n0 - s) = 0, and on
+    the proxy n is the sphere's radial normal at the tip, which is n0 on the line along
+    which the tip penetrates: the spring is zero at rest and MuJoCo's lambda is the rigid
+    20 N but for the penetration's tilt of the push, O(delta / l) ~ 1e-5 (as for the plane
+    in tests/test_arms.py): the tolerance is 1e-3 N.  The reported normal is the sphere's
+    inward normal at the tip to 1e-9 (seen: 1e-16), and 0.1 mrad of n0."""
+    m, b, q0 = bowl_plants()
+    arm = m.arm
+    x0 = np.array(arm.fk(q0))
+    n0 = inward(m.surf, x0)
+    P = np.eye(3) - np.outer(n0, n0)
+    f, k_t, d_t, k_n, d_n = 20.0, 2000.0, 60.0, 20.0, 2.0
+
+    def law(q, qd):
+        q, qd = np.asarray(q), np.asarray(qd)
+        J = np.array(arm.jacobian(q))
+        N = np.eye(len(q)) - np.linalg.pinv(J) @ J            # the null space's projector
+        push = -f * n0 - P @ (k_t * (np.array(arm.fk(q)) - x0) + d_t * (J @ qd))
+        return tuple(J.T @ push + np.asarray(arm.gravity(q)) + N @ (-k_n * (q - q0) - d_n * qd))
+    sb, sm = b.initial(q0), m.initial(q0)
+    assert sb.contact
+    L, X, C, NRM = 17, slice(14, 17), 19, slice(20, 23)      # truth columns of the 7-joint arm
+    for k in range(300):
+        sb, tb = b.step(sb, law(sb.q, sb.qd))
+        sm, tm = m.step(sm, law(sm.q, sm.qd))
+        if k > 0:
+            assert tm[C] == 1.0
+            assert float(np.linalg.norm(np.array(tm[NRM]) - inward(m.surf, tm[X]))) < 1e-9
+    assert tb[L] == pytest.approx(20.0, abs=1e-6)
+    assert tm[L] == pytest.approx(tb[L], abs=1e-3)
+    assert -1e-5 < tm[L + 1] < 0.0                          # penetrates by micrometres
+    assert float(np.linalg.norm(np.array(tm[NRM]) - n0)) < 1e-4
+
+
+def test_bowl_closed_loop_keeps_contact_and_tracks_the_builtin_plant(tmp_path):
+    """400 ticks of scenarios/panda_bowl_mujoco.toml and panda_bowl.toml, in-process: the
+    MuJoCo tip keeps contact from tick 1 (tick 0: on the surface without force), penetrates
+    by micrometres, its normal is the sphere's inward normal at the tip to 1e-9 every tick,
+    and its lambda_s stays within 0.3 N of the rigid plant's after the start-up (200 ms)."""
+    from harness import sim
+    from harness.report import load_run
+    runs = {}
+    for tag in ("panda_bowl_mujoco", "panda_bowl"):
+        sim.run_reference(config.load(SCENARIOS / f"{tag}.toml"), tmp_path / tag, progress=False, ticks=400)
+        runs[tag] = load_run(tmp_path / tag)[0]
+    a, r = runs["panda_bowl_mujoco"], runs["panda_bowl"]
+    assert a["contact"][1:].min() == 1.0
+    assert np.abs(a["phi_m"]).max() < 5e-5
+    surf = config.load(SCENARIOS / "panda_bowl.toml").surface.build()
+    x = np.c_[a["x_s_m_0"], a["x_s_m_1"], a["x_s_m_2"]]             # the true tip
+    nrm = np.c_[a["n_true_0"], a["n_true_1"], a["n_true_2"]]
+    np.testing.assert_allclose(a["phi_m"], [surf.phi(v) for v in x], rtol=0, atol=1e-15)
+    assert np.linalg.norm(nrm - [inward(surf, v) for v in x], axis=1)[1:].max() < 1e-9
+    assert np.abs(a["lambda_s_n"] - r["lambda_s_n"])[200:].max() < 0.3
 
 
 def test_tip_larger_than_the_curvature_is_rejected():
