@@ -138,7 +138,7 @@ def study(sc, lines: list[tuple[str, str | None]], delays: list[int], out, force
     from common import config
 
     from .report import load_run
-    from .study import run_many
+    from .cellrun import run_many
     if ticks is not None:
         sc = config.with_ticks(sc, ticks)
     out = Path(out)
