@@ -138,12 +138,19 @@ class LinkReceiver:
             return self.initial, 0
         p = self.pending
         if self.model is None:
-            # plain delay line: the message the schedule asks for is usable exactly now
+            # plain delay line: the message the schedule asks for is usable exactly now, and
+            # an older one that arrived after its own tick (real time, a transport slower
+            # than the schedule's phase) has been usable since: the newest of those wins
+            used = stamp
             v = p.pop(stamp, None)
+            if v is None and p:
+                used = max((s for s in p if s < stamp), default=-1)
+                if used >= 0:
+                    v = p.pop(used)
             if v is not None:
-                self.last_values, self.last_stamp = v[0], stamp
+                self.last_values, self.last_stamp = v[0], used
                 if p:
-                    for s in [s for s in p if s < stamp]:
+                    for s in [s for s in p if s < used]:
                         del p[s]
             return self.last_values, stamp - self.last_stamp
         if p:

@@ -116,6 +116,27 @@ def test_receiver_latest_value_and_rejection_reasons():
     assert min(ages[3:]) >= 1 and max(ages) <= 3 and len(set(ages[3:])) > 1
 
 
+def test_receiver_uses_a_message_that_arrived_after_its_tick():
+    """Real time over a transport slower than the schedule's phase (the CAN stand-in): the
+    message of stamp s arrives after tick s was computed.  Without a channel model it is
+    still the newest usable one at the next tick (age 1), as with a model and as the runtime
+    documents: it must not be skipped until a message arrives in time (which then never
+    happens, and the consumer's watchdog trips with every message received)."""
+    plain = LinkReceiver(offset=0, delay=0, initial=(0.0,))
+    modelled = LinkReceiver(0, 0, (0.0,), model(seed=1, jitter={"kind": "uniform", "max_s": 0.0}))
+    for rx in (plain, modelled):
+        assert rx.select(0, 0) == ((0.0,), 1)             # stamp 0 not there yet: initial
+        for k in range(1, 40):
+            assert rx.offer(k - 1, (float(k - 1),)) is None   # arrives one tick late
+            assert rx.select(k, k) == ((float(k - 1),), 1), (rx.model, k)
+        # two late ones at once: the newest wins, the older is gone; a future one waits
+        assert rx.offer(39, (39.0,)) is None and rx.offer(40, (40.0,)) is None
+        assert rx.offer(45, (45.0,)) is None
+        assert rx.select(41, 41) == ((40.0,), 1)
+        assert 39 not in rx.pending and 45 in rx.pending
+        assert rx.select(45, 45) == ((45.0,), 0)
+
+
 def test_reference_with_channel_is_deterministic(tmp_path):
     sc = config.load(PAPER)
     ch = msgspec.convert({"seed": 4, "loss": {"kind": "gilbert_elliott", "p_good_to_bad": 0.02,
