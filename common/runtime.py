@@ -128,8 +128,9 @@ class _Input:
         self._lat[tick] = now_ns - m[6]
 
     def drain(self):
-        now = monotonic_ns()
-        for raw in self.sub.drain():
+        raws = self.sub.drain()
+        now = monotonic_ns()        # after the drain: a CAN subscription reads its frames in it
+        for raw in raws:
             self._accept(raw, now)
 
     def wait_for(self, k: int, stamp: int, watch: "_Watchdog") -> tuple[tuple, int]:
@@ -179,8 +180,9 @@ class _Input:
     def freshest(self, k: int, stamp: int) -> tuple[tuple, int]:
         """Real time: the newest message usable by tick k, else the last one used."""
         self.k_now = k
-        now = monotonic_ns()                    # drain(), inlined: every real-time tick
-        for raw in self.sub.drain():
+        raws = self.sub.drain()                 # drain(), inlined: every real-time tick
+        now = monotonic_ns()
+        for raw in raws:
             self._accept(raw, now)
         return self._select(k, stamp)
 

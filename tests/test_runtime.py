@@ -290,3 +290,24 @@ def test_a_latched_watchdog_is_due_once_per_trip_and_only_with_its_producer_sile
     inp.last_arrival_ns = monotonic_ns()                     # sending (messages lost): acts on time
     assert due({"joint_command": 20}) == []
     assert not r._armed["joint_command"]
+
+
+def test_input_latency_is_taken_after_the_drain():
+    """A CAN subscription reads its frames from the socket inside ``drain()``: a frame sent
+    while the drain runs must not get a receive time before its send time (the CAN runs had
+    joint_state latencies down to -94 ms when a drain was stretched by a host stall)."""
+    codec = schema.Codec(schema.JOINT_STATE, "lat")
+
+    class ReadsInDrain:
+        def drain(self):
+            time.sleep(0.002)                 # the socket reads; the frame is sent meanwhile
+            return [codec.encode(0, 0, monotonic_ns(), (0.1, 0.2, 0.0))]
+
+    for call in ("freshest", "drain"):
+        inp = _Input(InputSpec("joint_state", 0, (0.0, 0.0, 0.0), 0), codec, ReadsInDrain(), None, 10)
+        if call == "freshest":
+            inp.freshest(0, 0)
+        else:
+            inp.drain()
+            inp._select(0, 0)
+        assert inp.used_latency_us >= 0, (call, inp.used_latency_us)
