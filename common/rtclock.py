@@ -321,7 +321,10 @@ class PeriodicTimer:
 #: SCHED_FIFO priority of each process under ``--rt auto|require`` (docs/realtime.md).  The
 #: plant is the physics and must integrate every tick, so it preempts the others; all three
 #: sit at the level ros2_control uses by default (50), far below the kernel's own threads.
-RT_PRIORITY = {"plant": 52, "slave": 51, "master": 50}
+RT_PRIORITY = {"plant": 52, "slave": 51, "master": 50,
+               # the CAN stand-in's relay (harness.canserver) carries the plant <-> slave
+               # frames: above the nodes, as a bus is never behind a node's computation
+               "can_server": 53}
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _CAP_SYS_NICE = 23

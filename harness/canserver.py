@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from common import schema
+from common import rtclock, schema
 from common.canio import KEY_COMMAND, KEY_STATE, CanJointBus, CanParams, bus_load
 from common.rtclock import monotonic_ns, sleep_until_ns
 
@@ -44,11 +44,15 @@ def _check_host(host: str):
 
 
 def serve(port: int, channel: str, host: str = "127.0.0.1", *, ready=None,
-          parent_pid: int | None = None):
+          parent_pid: int | None = None, rt: str = "off", prio: int | None = None) -> dict:
     """Host a python-can virtual bus ``channel`` for remote clients on ``host:port``
     (loopback only; timestamps preserved).  Blocks until interrupted (SIGINT/SIGTERM) or,
-    with ``parent_pid``, until that process is gone.  ``ready(port)`` is called once
-    listening (port 0 picks a free one)."""
+    with ``parent_pid``, until that process is gone.  ``ready(port, sched)`` is called once
+    listening (port 0 picks a free one).  ``rt``: the real-time policy (``rtclock.apply_rt``,
+    role ``can_server``, priority ``prio`` or ``RT_PRIORITY["can_server"]``) applied before
+    the server's threads exist, so that every relay thread inherits it: in a real-time run
+    the nodes are SCHED_FIFO and would otherwise preempt the relay of their own frames."""
+    sched = rtclock.apply_rt(rt, "can_server", prio)
     server = make_server(port, channel, host)
     if parent_pid:
         def _watch_parent():
@@ -57,12 +61,13 @@ def serve(port: int, channel: str, host: str = "127.0.0.1", *, ready=None,
         server.service_actions = _watch_parent     # called by serve_forever every poll
     try:
         if ready is not None:
-            ready(server.server_port)
+            ready(server.server_port, sched)
         server.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:
         pass
     finally:
         server.server_close()
+    return sched
 
 
 def make_server(port: int, channel: str, host: str = "127.0.0.1"):
@@ -85,13 +90,17 @@ def start_server_thread(port: int = 0, channel: str = "teleop-joint-io", host: s
 
 def start_server_process(port: int = 0, channel: str = "teleop-joint-io", *,
                          python: str = sys.executable, cwd: str | None = None,
-                         timeout_s: float = 20.0, log=None) -> tuple[subprocess.Popen, str]:
+                         timeout_s: float = 20.0, log=None, rt: str = "off",
+                         prio: int | None = None) -> tuple[subprocess.Popen, str]:
     """Start ``python -m harness.canserver serve`` and wait until it listens.  Returns (process,
-    ws URL).  ``port=0``: the server picks a free port and reports it.  Stop it with
+    ws URL).  ``port=0``: the server picks a free port and reports it.  ``rt``/``prio``: its
+    real-time policy (:func:`serve`; a real-time run passes its ``--rt``).  Stop it with
     :func:`stop_process`."""
     cwd = cwd or str(Path(__file__).resolve().parent.parent)
+    extra = ["--rt", rt] + (["--sched-fifo", str(prio)] if prio else [])
     proc = subprocess.Popen([python, "-m", "harness.canserver", "serve", "--port", str(port),
-                             "--channel", channel, "--parent-pid", str(os.getpid())], cwd=cwd, stdout=subprocess.PIPE,
+                             "--channel", channel, "--parent-pid", str(os.getpid())] + extra,
+                            cwd=cwd, stdout=subprocess.PIPE,
                             stderr=log if log is not None else subprocess.DEVNULL, text=True)
     line = _readline_timeout(proc, timeout_s)
     if not line.startswith("ready "):
@@ -128,13 +137,20 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
 
 # =========================================================================== CLI
 
-def _echo_main(url: str, run_id: str, ticks: int, params: CanParams):
+def _percentiles(us: list) -> str:
+    v = sorted(us)
+    q = lambda p: v[min(len(v) - 1, int(p / 100 * len(v)))]  # noqa: E731
+    return f"median {q(50):.0f} us, p90 {q(90):.0f} us, p99 {q(99):.0f} us, max {v[-1]:.0f} us"
+
+
+def _echo_main(url: str, run_id: str, ticks: int, params: CanParams, warmup: int = 0):
     """The slave side of ``rtt``: echo every state tick as a command tick (values = q)."""
     b = CanJointBus("slave", run_id, interface="remote", channel=url, params=params)
     sub = b.subscriber(KEY_STATE, depth=4096)
     pub = b.publisher(KEY_COMMAND)
     codec = schema.Codec(schema.JOINT_STATE, run_id)
     out = schema.Codec(schema.JOINT_COMMAND, run_id)
+    one_way = []
     try:
         while not pub.matching:
             sleep_until_ns(monotonic_ns() + 1_000_000)
@@ -143,21 +159,28 @@ def _echo_main(url: str, run_id: str, ticks: int, params: CanParams):
             if raw is None:
                 return 3
             d = codec.decode(raw)
+            one_way.append((monotonic_ns() - d.send_ns) / 1e3)
             pub(out.encode(d.tick, d.seq, d.send_ns, (d.values[0] * 1e-3, d.values[1] * 1e-3)))
+        if warmup < len(one_way):
+            print(f"one way (2 status frames, send -> assembled in the echo, {len(one_way) - warmup} "
+                  f"ticks): {_percentiles(one_way[warmup:])}", flush=True)
         return 0
     finally:
         b.close()
 
 
 def _rtt_main(args) -> int:
-    import statistics
     params = CanParams(emulate_frame_time=args.frame_time, bitrate_bps=args.bitrate)
     run_id = f"rtt{os.getpid()}"
-    server, url = start_server_process(args.port, f"rtt-{run_id}")
+    server, url = start_server_process(args.port, f"rtt-{run_id}", rt=args.rt)
     echo = subprocess.Popen([sys.executable, "-m", "harness.canserver", "_echo", "--url", url,
                              "--run-id", run_id, "--ticks", str(args.ticks + args.warmup),
-                             "--bitrate", str(args.bitrate)] + (["--frame-time"] if args.frame_time else []),
+                             "--bitrate", str(args.bitrate), "--rt", args.rt,
+                             "--warmup", str(args.warmup)]
+                            + (["--frame-time"] if args.frame_time else []),
                             cwd=str(Path(__file__).resolve().parent.parent))
+    # the two ends as the runtime's nodes (plant 52, slave 51), the relay above them
+    sched = rtclock.apply_rt(args.rt, "plant")
     b = None
     try:
         b = CanJointBus("plant", run_id, interface="remote", channel=url, params=params)
@@ -187,13 +210,11 @@ def _rtt_main(args) -> int:
                 rtts.append((t1 - t0) / 1e3)
             if args.period_us:
                 sleep_until_ns(t0 + args.period_us * 1000)
-        rtts.sort()
-        q = lambda p: rtts[min(len(rtts) - 1, int(p / 100 * len(rtts)))]  # noqa: E731
         print(f"CAN tick round trip via python-can-remote ({url}, 2 status + 2 command frames, "
               f"{len(rtts)} ticks{', emulated frame time at %d bit/s' % args.bitrate if args.frame_time else ''}): "
-              f"median {statistics.median(rtts):.0f} us, p90 {q(90):.0f} us, p99 {q(99):.0f} us, "
-              f"max {rtts[-1]:.0f} us")
-        print(f"counts: { {k: v for k, v in b.counts.items() if v} }")
+              f"{_percentiles(rtts)}")
+        print(f"counts: { {k: v for k, v in b.counts.items() if v} }; rt {args.rt}: "
+              f"{'SCHED_FIFO' if sched.get('sched_fifo') else 'default policy'}")
         return 0
     finally:
         if b is not None:
@@ -223,6 +244,10 @@ def main(argv=None) -> int:
     s.add_argument("--host", default="127.0.0.1", help="loopback address to bind")
     s.add_argument("--parent-pid", type=int, default=0,
                    help="exit when this process (the one that started the server) is gone")
+    s.add_argument("--rt", choices=("auto", "require", "off"), default="off",
+                   help="real-time policy of the relay threads (auto: SCHED_FIFO %d where "
+                        "permitted)" % rtclock.RT_PRIORITY["can_server"])
+    s.add_argument("--sched-fifo", type=int, default=0, help="SCHED_FIFO priority (with --rt)")
     r = sp.add_parser("rtt", help="tick round trip through a remote server subprocess")
     r.add_argument("--port", type=int, default=0)
     r.add_argument("--ticks", type=int, default=2000)
@@ -230,12 +255,16 @@ def main(argv=None) -> int:
     r.add_argument("--period-us", type=int, default=1000, help="pace ticks (0: back to back)")
     r.add_argument("--bitrate", type=int, default=1_000_000)
     r.add_argument("--frame-time", action="store_true", help="emulate the frame time")
+    r.add_argument("--rt", choices=("auto", "require", "off"), default="off",
+                   help="real-time policy of the server and both ends, as in a real-time run")
     e = sp.add_parser("_echo")
     e.add_argument("--url", required=True)
     e.add_argument("--run-id", required=True)
     e.add_argument("--ticks", type=int, required=True)
     e.add_argument("--bitrate", type=int, default=1_000_000)
     e.add_argument("--frame-time", action="store_true")
+    e.add_argument("--rt", choices=("auto", "require", "off"), default="off")
+    e.add_argument("--warmup", type=int, default=0)
     lo = sp.add_parser("load", help="bus load of the joint I/O")
     lo.add_argument("--bitrate", type=int, default=1_000_000)
     lo.add_argument("--joints", type=int, default=2)
@@ -244,17 +273,26 @@ def main(argv=None) -> int:
     if args.cmd == "serve":
         import signal
         signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        def ready(port, sched):
+            fifo = sched.get("sched_fifo")
+            why = f" ({sched['warning']})" if sched.get("warning") else ""
+            print(f"ready {remote_url(port, args.host)} pid {os.getpid()} "
+                  f"sched {'SCHED_FIFO %d' % fifo if fifo else 'default'}{why}", flush=True)
         try:
             serve(args.port, args.channel, args.host, parent_pid=args.parent_pid or None,
-                  ready=lambda port: print(f"ready {remote_url(port, args.host)} pid {os.getpid()}",
-                                           flush=True))
+                  ready=ready, rt=args.rt, prio=args.sched_fifo or None)
+        except rtclock.RtError as exc:
+            print(f"error: {exc}", flush=True)
+            return 2
         except (ValueError, OSError) as exc:
             print(f"error: {exc}", flush=True)
             return 2
         return 0
     if args.cmd == "_echo":
+        rtclock.apply_rt(args.rt, "slave")
         return _echo_main(args.url, args.run_id, args.ticks,
-                          CanParams(emulate_frame_time=args.frame_time, bitrate_bps=args.bitrate))
+                          CanParams(emulate_frame_time=args.frame_time, bitrate_bps=args.bitrate),
+                          args.warmup)
     if args.cmd == "rtt":
         return _rtt_main(args)
     return _load_main(args)

@@ -21,6 +21,16 @@ from common.nodes import NAMES
 from common.procutil import stop_groups
 
 
+def can_server_policy(args) -> tuple[str, int | None]:
+    """(rt mode, SCHED_FIFO priority or None) of the CAN stand-in's relay: in real time the
+    run's ``--rt`` (``--sched-fifo``: that priority, as the nodes), since below the SCHED_FIFO
+    nodes the relay waits for their computation and every frame arrives late (docs/can.md);
+    lock-step: the default policy, as the nodes."""
+    if args.mode == "lockstep":
+        return "off", None
+    return getattr(args, "rt", "auto"), getattr(args, "sched_fifo", 0) or None
+
+
 def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
     c = [sys.executable, "-m", f"{name}_proc", "--scenario", str(args.scenario), "--run-id", run_id,
          "--out", str(out), "--mode", args.mode, "--transport", args.transport,
@@ -203,7 +213,8 @@ def main(args) -> int:
         from .canserver import start_server_process
         args.joint_io_resolved = resolve_joint_io(args.joint_io, args.can_channel)
         if args.joint_io_resolved == "remote":
-            can_server, can_url = start_server_process(0, f"teleop-{run_id}")
+            rt, prio = can_server_policy(args)
+            can_server, can_url = start_server_process(0, f"teleop-{run_id}", rt=rt, prio=prio)
             print(f"joint I/O over CAN: python-can-remote stand-in at {can_url} (no SocketCAN here)")
         else:
             can_url = args.can_channel or "vcan0"

@@ -8,6 +8,7 @@ import contextlib
 import math
 import os
 import random
+import socket
 import subprocess
 import sys
 import threading
@@ -471,6 +472,50 @@ def test_remote_server_subprocess_two_client_processes():
             canserver.stop_process(echo)
         canserver.stop_process(srv)
     assert srv.returncode is not None
+
+
+def _sched_of_threads(pid: int) -> set:
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):
+            out.add((os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority))
+    return out
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_FIFO") or not os.path.isdir("/proc/self/task"),
+                    reason="needs Linux scheduling policies")
+def test_remote_server_relays_at_real_time_priority_in_a_real_time_run():
+    """In a real-time run the nodes are SCHED_FIFO: a relay left at the default policy is
+    preempted by them and every frame arrives after the tick that needs it (the slave's
+    state_lost at tick 9).  The start-up gives the server the run's --rt (lock-step: off),
+    and the relay threads made for each client inherit it."""
+    from argparse import Namespace
+    from common import rtclock
+    from harness.startall import can_server_policy
+    assert can_server_policy(Namespace(mode="realtime", rt="auto", sched_fifo=0)) == ("auto", None)
+    assert can_server_policy(Namespace(mode="realtime", rt="off", sched_fifo=0)) == ("off", None)
+    assert can_server_policy(Namespace(mode="realtime", rt="auto", sched_fifo=60)) == ("auto", 60)
+    assert can_server_policy(Namespace(mode="lockstep", rt="auto", sched_fifo=60)) == ("off", None)
+    permitted, why = rtclock.rt_permission()
+    run = f"rtp{os.getpid()}"
+    for rt in ("off", "auto"):
+        srv, url = canserver.start_server_process(0, f"teleop-{run}-{rt}", rt=rt)
+        b = None
+        try:
+            b = canio.CanJointBus("plant", run, interface="remote", channel=url)
+            b.matching()                       # the server now has the relay threads of b
+            # no Nagle on our end (python-can-remote's server sets TCP_NODELAY on its own)
+            assert b.can.socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+            time.sleep(0.2)
+            pols = _sched_of_threads(srv.pid)
+            if rt == "auto" and permitted:
+                assert pols == {(os.SCHED_FIFO, rtclock.RT_PRIORITY["can_server"])}, pols
+            else:
+                assert pols == {(os.SCHED_OTHER, 0)}, (pols, why)
+        finally:
+            if b is not None:
+                b.close()
+            canserver.stop_process(srv)
 
 
 def test_remote_server_thread_two_client_objects():
