@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -195,6 +196,17 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False, mode: str = 
             p.unlink()
     return {"status": status, "reason": reason, "metrics": metrics or {}, "checks": checks or {},
             "wall_time_s": time.perf_counter() - t0, "mode": mode}
+
+
+def default_jobs(mode: str = "reference") -> int:
+    """``--jobs`` when it is not given: one worker process per CPU this process may use, but
+    one in real time (runs side by side would share the CPUs and measure each other)."""
+    if mode == "realtime":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):            # not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def run_many(cells: list[tuple[dict, str]], jobs: int, done, keep_records: bool = False,

@@ -63,7 +63,7 @@ from pathlib import Path
 from common.config import DEFAULT_SCENARIO
 
 # one run and how it is judged: harness/cellrun.py
-from .cellrun import BOUNDS, FORCE_BLOWUP_N, MODE_NOTES, MODES, TIMING_KEYS
+from .cellrun import BOUNDS, FORCE_BLOWUP_N, MODE_NOTES, MODES, TIMING_KEYS, default_jobs
 
 DEFAULT_DELAYS = "0,5,10,20,50,100,200"
 DEFAULT_MASTERS = "ideal,physical"
@@ -102,7 +102,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", help="output directory (default runs/delay-study)")
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
-    p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes, default 1)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs in parallel (processes; default: one per CPU, 1 with --mode realtime)")
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="study delay/loss: run the runs on the Dask scheduler at ADDRESS "
                         "(tcp://HOST:PORT) instead of local processes, as teleop sweep --cluster")
@@ -496,7 +497,8 @@ def main(args) -> int:
     from .cluster import ClusterError
     try:
         study = study_delay(sc, delays, masters, out, loss=float(g("loss", 0.0)), seed=int(g("seed", 1)),
-                            ticks=g("ticks"), jobs=int(g("jobs", 1)), progress=not g("quiet", False),
+                            ticks=g("ticks"), jobs=int(g("jobs", default_jobs(g("mode", "reference")))),
+                            progress=not g("quiet", False),
                             keep_records=bool(g("keep_records", False)), scenario_path=scenario_path,
                             schemes=schemes, force=force, losses=losses, mode=g("mode", "reference"),
                             cluster=g("cluster"))

@@ -44,7 +44,7 @@ from pathlib import Path
 from common.config import DEFAULT_SCENARIO
 
 from . import cluster as _cluster
-from .cellrun import MODES, TIMING_KEYS
+from .cellrun import MODES, TIMING_KEYS, default_jobs
 
 COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
            "channel_energy_min_j")
@@ -64,7 +64,8 @@ def add_arguments(p) -> None:
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
     p.add_argument("--out", help="sweep directory (default runs/sweep); resumed when it exists")
-    p.add_argument("--jobs", type=int, default=1, help="cells in parallel (local processes, default 1)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="cells in parallel (local processes; default: one per CPU, 1 with --mode realtime)")
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="run the cells on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead "
                         "of local processes (--jobs is then unused)")
@@ -420,8 +421,10 @@ def main(args) -> int:
     sc = config.load(args.scenario)
     out = Path(args.out or "runs/sweep")
     try:
-        res = sweep(sc, args.sets, out, seeds=args.seeds, ticks=args.ticks, jobs=args.jobs,
-                    progress=not args.quiet, cluster=args.cluster, mode=getattr(args, "mode", "reference"),
+        mode = getattr(args, "mode", "reference")
+        jobs = args.jobs if args.jobs is not None else default_jobs(mode)
+        res = sweep(sc, args.sets, out, seeds=args.seeds, ticks=args.ticks, jobs=jobs,
+                    progress=not args.quiet, cluster=args.cluster, mode=mode,
                     figures=not getattr(args, "no_figures", False))
     except (SweepError, _cluster.ClusterError) as e:
         print(f"teleop sweep: error: {e}", file=sys.stderr)

@@ -237,6 +237,7 @@ def main(args) -> int:
     (missing ones take their defaults)."""
     from common import config
 
+    from .cellrun import default_jobs
     from .study import arg_getter
     g = arg_getter(args)
 
@@ -257,7 +258,8 @@ def main(args) -> int:
         raise ValueError(f"--f-min: 1 / f_min = {1.0 / f_min:g} s must be a whole number of ticks")
     out = Path(g("out", "runs/transparency"))
     doc = study(sc, lines, delays, out, force=g("force", "estimated"), amplitude=amplitude, f_min=f_min,
-                f_max=f_max, n_freqs=n_freqs, start_s=start_s, ticks=g("ticks"), jobs=int(g("jobs", 1)),
+                f_max=f_max, n_freqs=n_freqs, start_s=start_s, ticks=g("ticks"),
+                jobs=int(g("jobs", default_jobs())),
                 progress=not g("quiet", False), keep_records=bool(g("keep_records", False)),
                 scenario_path=scenario_path)
     print(f"{'line':22s} {'delay':>5s} {'status':12s} {'environment':11s} {'k_t(f1) [N/m]':>14s} "

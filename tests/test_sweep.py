@@ -137,3 +137,24 @@ def test_a_json_scenario_loads_as_its_toml(tmp_path):
     p.write_text("{")
     with pytest.raises(config.ScenarioError, match="not valid JSON"):
         config.load(p)
+
+
+def test_jobs_default_to_one_per_cpu_but_one_in_real_time(monkeypatch, tmp_path):
+    """Cells run in parallel on the local CPUs unless --jobs says otherwise; real time one
+    at a time (cells side by side would measure each other)."""
+    import argparse
+
+    from harness import cellrun
+    monkeypatch.setattr(cellrun.os, "sched_getaffinity", lambda pid: {0, 2, 5}, raising=False)
+    assert cellrun.default_jobs() == 3 and cellrun.default_jobs("lockstep") == 3
+    assert cellrun.default_jobs("realtime") == 1
+    seen = []
+    done = {"cells": 0, "ran": 0, "skipped": 0, "wall_time_s": 0.0}
+    monkeypatch.setattr(sweep, "sweep", lambda *a, **k: seen.append(k["jobs"]) or done)
+    p = argparse.ArgumentParser()
+    sweep.add_arguments(p)
+    for argv, jobs in (([], 3), (["--mode", "lockstep"], 3), (["--mode", "realtime"], 1),
+                       (["--jobs", "1"], 1), (["--jobs", "2", "--mode", "lockstep"], 2)):
+        (tmp_path / "sweep.md").write_text("")          # what main prints after the sweep
+        assert sweep.main(p.parse_args(argv + ["--out", str(tmp_path), "--quiet", "--no-figures"])) == 0
+        assert seen[-1] == jobs, argv
