@@ -198,6 +198,21 @@ def run_one(sc_dict: dict, run_dir: str, keep_record: bool = False, mode: str = 
             "wall_time_s": time.perf_counter() - t0, "mode": mode}
 
 
+def add_run_options(p, unit: str, scope: str = "") -> None:
+    """``--jobs``, ``--cluster`` and ``--mode`` of ``teleop sweep`` and ``teleop study``:
+    ``unit`` names what runs ("cells", "runs"); ``scope`` prefixes the help of the two that
+    only some subcommands take (e.g. "study delay/loss: ")."""
+    p.add_argument("--jobs", type=int, default=None,
+                   help=f"{unit} in parallel (local processes; default: one per CPU, 1 with --mode realtime)")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help=f"{scope}run the {unit} on the Dask scheduler at ADDRESS (tcp://HOST:PORT) "
+                        "instead of local processes (--jobs is then unused)")
+    p.add_argument("--mode", choices=MODES, default="reference",
+                   help=f"{scope}each of the {unit}: the in-process reference run (default), the three "
+                        "processes in lock-step, or the three processes in real time (one at a time; "
+                        "the table gains the verdict and the timing)")
+
+
 def default_jobs(mode: str = "reference") -> int:
     """``--jobs`` when it is not given: one worker process per CPU this process may use, but
     one in real time (runs side by side would share the CPUs and measure each other)."""

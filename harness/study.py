@@ -63,7 +63,7 @@ from pathlib import Path
 from common.config import DEFAULT_SCENARIO
 
 # one run and how it is judged: harness/cellrun.py
-from .cellrun import BOUNDS, FORCE_BLOWUP_N, MODE_NOTES, MODES, TIMING_KEYS, default_jobs
+from .cellrun import BOUNDS, FORCE_BLOWUP_N, MODE_NOTES, TIMING_KEYS, add_run_options, default_jobs
 
 DEFAULT_DELAYS = "0,5,10,20,50,100,200"
 DEFAULT_MASTERS = "ideal,physical"
@@ -102,15 +102,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", help="output directory (default runs/delay-study)")
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
-    p.add_argument("--jobs", type=int, default=None,
-                   help="runs in parallel (processes; default: one per CPU, 1 with --mode realtime)")
-    p.add_argument("--cluster", metavar="ADDRESS",
-                   help="study delay/loss: run the runs on the Dask scheduler at ADDRESS "
-                        "(tcp://HOST:PORT) instead of local processes, as teleop sweep --cluster")
-    p.add_argument("--mode", choices=MODES, default="reference",
-                   help="study delay/loss: each run in one process (default), or as the three "
-                        "processes in lock-step, or in real time (one at a time; the rows gain the "
-                        "verdict and the timing)")
+    add_run_options(p, "runs", scope="study delay/loss: ")
     p.add_argument("--keep-records", action="store_true", help="keep each run's record.arrows")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 

@@ -44,7 +44,7 @@ from pathlib import Path
 from common.config import DEFAULT_SCENARIO
 
 from . import cluster as _cluster
-from .cellrun import MODES, TIMING_KEYS, default_jobs
+from .cellrun import MODES, TIMING_KEYS, add_run_options, default_jobs
 
 COLUMNS = ("status", "stable", "force_err_rms_n", "transparency_err_rms_n", "pos_err_rms_mm",
            "channel_energy_min_j")
@@ -64,15 +64,7 @@ def add_arguments(p) -> None:
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     p.add_argument("--ticks", type=int, help="shorten every run to this many ticks")
     p.add_argument("--out", help="sweep directory (default runs/sweep); resumed when it exists")
-    p.add_argument("--jobs", type=int, default=None,
-                   help="cells in parallel (local processes; default: one per CPU, 1 with --mode realtime)")
-    p.add_argument("--cluster", metavar="ADDRESS",
-                   help="run the cells on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead "
-                        "of local processes (--jobs is then unused)")
-    p.add_argument("--mode", choices=MODES, default="reference",
-                   help="each cell: the in-process reference run (default), the three processes "
-                        "in lock-step, or the three processes in real time (one cell at a time; "
-                        "adds the verdict and the timing columns)")
+    add_run_options(p, "cells")
     p.add_argument("--no-figures", action="store_true", help="no sweep.png")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
