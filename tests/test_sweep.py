@@ -116,8 +116,10 @@ def test_a_realtime_cell_reports_its_verdict_and_timing(tmp_path):
     assert {m["mode"] for m in metas.values()} == {"realtime"}
     rates = {(l, i["fresh_input_rate"]) for m in metas.values() for l, i in m["timing"]["inputs"].items()}
     assert {l for l, _ in rates} == {"joint_state", "joint_command", "scheme_command", "scheme_feedback"}
-    low = min(rates, key=lambda x: x[1])
-    assert (row["lowest_fresh_link"], row["lowest_fresh_input_rate"]) == low
+    low = min(r for _, r in rates)
+    assert row["lowest_fresh_input_rate"] == low
+    # the link it belongs to (two links may tie: 300 ticks give rates like 299/300)
+    assert (row["lowest_fresh_link"], low) in rates
     assert row["overruns_max"] == max(m["timing"]["overruns"] for m in metas.values())
     assert row["verdict"] == json.loads((run / "metrics.json").read_text())["verdict"]
     header = (tmp_path / "rt" / "sweep.csv").read_text().splitlines()[0].split(",")
