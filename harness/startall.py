@@ -258,15 +258,19 @@ def main(args) -> int:
             if spinners.errors:
                 print(f"keep-awake: {'; '.join(spinners.errors)}", flush=True)
     try:
+        by_hand = []
         for name in NAMES:
             cmd = _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url)
             if name in skip:
-                print(f"not starting {name}; start it by hand (in a debugger or profiler) with:\n  "
-                      + " ".join(shlex.quote(c) for c in cmd), flush=True)
+                by_hand.append((name, cmd))
                 continue
             logs[name] = open(out / f"{name}.log", "w")
             procs[name] = subprocess.Popen(cmd, stdout=logs[name], stderr=subprocess.STDOUT,
                                            start_new_session=True, cwd=os.getcwd())
+        # after the others are spawned: when the user reads this, they are already waiting for it
+        for name, cmd in by_hand:
+            print(f"not starting {name}; start it by hand (in a debugger or profiler) with:\n  "
+                  + " ".join(shlex.quote(c) for c in cmd), flush=True)
         try:
             bus, sub = _progress_bus(run_id, args.transport, out, getattr(args, "secure", None))
         except Exception as e:  # progress is a convenience; the run goes on without it

@@ -243,6 +243,7 @@ class Tap:
         stats: dict[str, _Stats] = collections.defaultdict(_Stats)
         total = 0
         why = ""
+        quiet = a.rate or a.latency     # before the try: a Ctrl-C during set-up reaches the summary
 
         def pump(sub):
             recv = sub.handler.recv
@@ -264,7 +265,6 @@ class Tap:
                 t = threading.Thread(target=pump, args=(sub,), daemon=True, name=f"tap-{k}")
                 t.start()
                 threads.append(t)
-            quiet = a.rate or a.latency
             t0 = time.monotonic()
             deadline = t0 + a.duration if a.duration else None
             wait_until = t0 + a.wait

@@ -4,6 +4,7 @@ runs in a child process (never make the test runner itself real-time); the unpri
 cases run as the `nobody` user through setpriv (skipped without root or setpriv)."""
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -38,6 +39,27 @@ root_only = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"),
                                reason="needs root and setpriv to run a case with and without privileges")
 
 
+@functools.lru_cache(maxsize=1)
+def _nobody_probe() -> str | None:
+    """Why the `nobody` user cannot run this checkout's Python (None when it can): a checkout
+    under a directory private to root (e.g. one `mktemp -d` made) is out of its reach."""
+    r = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all",
+                        sys.executable, "-c", "import common.rtclock"], cwd="/", capture_output=True,
+                       text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if r.returncode == 0:
+        return None
+    last = (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
+    return (f"the nobody user cannot run this checkout ({ROOT}) with {sys.executable}: {last} "
+            f"(is a parent directory private to root?)")
+
+
+@pytest.fixture
+def nobody():
+    why = _nobody_probe()
+    if why:
+        pytest.skip(why)
+
+
 @root_only
 def test_auto_as_root_is_fifo_at_the_role_priority_with_mlockall():
     r = _run("auto")
@@ -51,20 +73,20 @@ def test_off_leaves_the_default_policy():
 
 
 @root_only
-def test_auto_without_privilege_warns_once_and_carries_on():
+def test_auto_without_privilege_warns_once_and_carries_on(nobody):
     r = _run("auto", as_nobody=True)
     assert r["perm"] is False and r["policy"] == "SCHED_OTHER" and r["sched_fifo"] is None
     assert "real-time scheduling unavailable" in r["warning"] and "RLIMIT_RTPRIO 0" in r["warning"]
 
 
 @root_only
-def test_require_without_privilege_fails_at_start_up():
+def test_require_without_privilege_fails_at_start_up(nobody):
     r = _run("require", as_nobody=True)
     assert "--rt require" in r["error"] and "not permitted" in r["error"]
 
 
 @root_only
-def test_process_cli_require_exits_2_naming_the_cause():
+def test_process_cli_require_exits_2_naming_the_cause(nobody):
     import tempfile
     tmp = Path(tempfile.mkdtemp(prefix="teleop-rt-"))     # pytest's tmp is root-only
     os.chmod(tmp, 0o777)

@@ -421,3 +421,32 @@ def test_tap_errors_are_clear(tmp_path):
     (tmp_path / "endpoints.json").write_text("{not json")
     r = subprocess.run(TELEOP + ["tap", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not JSON" in r.stderr
+
+
+def test_ctrl_c_while_subscribing_still_ends_with_the_summary(tmp_path, monkeypatch):
+    """A Ctrl-C between "connecting" and the loop (while the subscribers are declared): exit 130
+    with the "stopped" line, not an error about a variable the loop had not set yet."""
+    import io
+    from common.transport import endpoints_document, run_endpoints, write_endpoints_file
+    from harness import tap
+    from harness.cli import build_parser
+    run_id = f"tapint{uuid.uuid4().hex[:6]}"
+    write_endpoints_file(tmp_path, endpoints_document(run_id, run_endpoints(run_id, ["plant", "slave", "master"])))
+
+    class Session:
+        def declare_subscriber(self, *a, **k):
+            raise KeyboardInterrupt
+
+    class Bus:
+        session = Session()
+        closed = False
+
+        def close(self):
+            Bus.closed = True
+
+    monkeypatch.setattr(tap.Tap, "_open", lambda self, where: Bus())
+    args = build_parser().parse_args(["tap", str(tmp_path), "--rate"])
+    err = io.StringIO()
+    assert tap.Tap(args, out=io.StringIO(), err=err).run() == 130
+    assert "stopped: interrupted; 0 messages" in err.getvalue(), err.getvalue()
+    assert Bus.closed
