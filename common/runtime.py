@@ -79,6 +79,79 @@ def _cpu_use(start, k_end: int) -> dict:
             "involuntary_switches": ru.ru_nivcsw - ru0.ru_nivcsw}
 
 
+class _TickAccount:
+    """Where the time of each tick went, from the kernel's own accounting of the tick thread:
+    its CPU time (``CLOCK_THREAD_CPUTIME_ID``, which excludes the hypervisor's steal on a
+    kernel with paravirtual time accounting) and its run delay (``/proc/thread-self/schedstat``:
+    time runnable but waiting for a CPU, i.e. preempted or queued behind other threads of
+    this machine).  The rest of a tick's span (from its deadline, or from the end of the
+    previous tick when that was later, to the end of its record row) is *unaccounted*: the
+    vCPU itself was not running (steal) or the timer fired late.  Two syscalls a tick.
+    Without the schedstat file (not Linux, no CONFIG_SCHED_INFO) every figure is NaN."""
+
+    __slots__ = ("fd", "cpu", "delay", "end")
+
+    def __init__(self):
+        try:
+            self.fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self.delay = int(os.pread(self.fd, 64, 0).split()[1])
+        except (OSError, ValueError, IndexError):
+            self.fd, self.delay = None, 0
+        self.cpu = time.thread_time_ns()
+        self.end = 0
+
+    def take(self, deadline_ns: int, now_ns: int) -> tuple[float, float, float]:
+        """(cpu_us, queued_us, unaccounted_us) of the tick ending now (monotonic ns)."""
+        if self.fd is None:
+            return _NAN, _NAN, _NAN
+        cpu = time.thread_time_ns()
+        try:
+            delay = int(os.pread(self.fd, 64, 0).split()[1])
+        except (OSError, ValueError, IndexError):
+            delay = self.delay
+        c, q = cpu - self.cpu, delay - self.delay
+        start = deadline_ns if deadline_ns > self.end else self.end
+        self.cpu, self.delay, self.end = cpu, delay, now_ns
+        u = (now_ns - start) - c - q
+        return c / 1e3, q / 1e3, (u if u > 0 else 0) / 1e3
+
+    def close(self):
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def _account(a: dict, late, wait, comp, period_us: float, realtime: bool) -> dict | None:
+    """Percentiles of the ticks' own CPU, queued and unaccounted time (``_TickAccount``), and
+    the overruns by cause, each the first of these that holds:
+
+    * ``overruns_host``: on time without the tick's unaccounted time (the hypervisor's steal,
+      a late timer: the host's, not the emulator's);
+    * ``overruns_queued``: on time without its queued time as well (threads of higher or
+      equal priority on this machine had the CPU: in real time, the other processes);
+    * ``overruns_carried``: its own CPU time fits the period, the rest was the end of an
+      earlier, late tick (a cascade: its cause is counted on that tick);
+    * ``overruns_own``: its own CPU time alone exceeded the period."""
+    cpu, q, u = (a.get(c) for c in ("cpu_us", "queued_us", "unaccounted_us"))
+    if cpu is None or not len(cpu) or not np.isfinite(cpu).all():
+        return None
+    out = {}
+    for name, v in (("cpu", cpu), ("queued", q), ("unaccounted", u)):
+        out[name] = {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+                     "max": float(v.max()), "sum_ms": float(v.sum() / 1e3)}
+    if realtime:
+        over = late + comp > period_us          # the definition of an overrun (above)
+        total = late + wait + comp              # from the deadline to the end of the row
+        host = over & (total - u <= period_us)
+        queued = over & ~host & (total - u - q <= period_us)
+        carried = over & ~host & ~queued & (cpu <= period_us)
+        out["overruns_host"] = int(np.count_nonzero(host))
+        out["overruns_queued"] = int(np.count_nonzero(queued))
+        out["overruns_carried"] = int(np.count_nonzero(carried))
+        out["overruns_own"] = int(np.count_nonzero(over & ~host & ~queued & ~carried))
+    return out
+
+
 class _Input:
     """One input link: decoding, per-reason rejection counts, and the transport-free
     receiving end (``channel.LinkReceiver``: emulated channel, latest-value semantics)."""
@@ -728,7 +801,8 @@ class ProcessRunner:
                            {"mode": self.mode, "process": node.name, "run": self.run_id}, on_flush=hook,
                            **kw)
         in_links = list(self.inputs)
-        tcols = (["lateness_us", "wait_us", "compute_us", "missed"] + [f"age_ticks_{l}" for l in in_links]
+        tcols = (["lateness_us", "wait_us", "compute_us", "missed", "cpu_us", "queued_us", "unaccounted_us"]
+                 + [f"age_ticks_{l}" for l in in_links]
                  + [f"latency_us_{l}" for l in in_links])
         trec = Rec(self.dir / f"timing_{node.name}.arrows", tcols, self.sc.run.flush_ticks,
                    on_flush=hook, **kw)
@@ -784,6 +858,8 @@ class ProcessRunner:
         behind = False
         stall_ns = self.host_stall_ns
         self._steal_sample()
+        acct = _TickAccount()        # opened on the tick thread: /proc/thread-self is this thread
+        acct_take = acct.take
         cpu0 = None
         try:
             if not realtime:
@@ -852,15 +928,21 @@ class ProcessRunner:
                 seq += 1
                 if row is not None:
                     rec_append(row)
-                    t2 = pc()
+                    t2 = pc()           # CLOCK_MONOTONIC, as the timer's deadlines
+                    # where the tick's span went (from its deadline; in lock-step from its
+                    # inputs, as the wait for them is not the tick's): own CPU, queued, the rest
+                    cpu_us, q_us, u_us = acct_take(timer.epoch_ns + k * per if realtime else t1, t2)
                     # one timing row per record row, on the record's tick (the plant's and the
                     # master's process tick k writes record row k-1; their tick 0 only publishes)
-                    trow = [row[0], row[1], late / 1e3, (t1 - t0) / 1e3, (t2 - t1) / 1e3, float(skip)]
+                    trow = [row[0], row[1], late / 1e3, (t1 - t0) / 1e3, (t2 - t1) / 1e3, float(skip),
+                            cpu_us, q_us, u_us]
                     for link in in_links:
                         trow.append(float(ages[link]) if link in ages else -1.0)
                     for link, inp in in_pairs:
                         trow.append(inp.used_latency_us if link in ages else _NAN)
                     trec_append(trow)
+                else:
+                    acct_take(timer.epoch_ns + k * per if realtime else t1, pc())
                 if late > worst_late:
                     worst_late = late
                 if now - status_ns > STATUS_EVERY_NS:
@@ -881,6 +963,7 @@ class ProcessRunner:
             # the loop is over: the wrap-up (records, summary, rerun export) must not run at
             # real-time priority while the peers may still be ticking on these two cores
             drop_rt()
+            acct.close()
             if cpu0 is not None:
                 self._cpu = _cpu_use(cpu0, k)
             # the loop is over (teleop start gives the wrap-up its own, longer bound)
@@ -934,6 +1017,8 @@ class ProcessRunner:
             "compute_us": {**pct(comp, (50, 99)), "max": float(comp.max()) if len(comp) else None},
             "input_wait_us": {**pct(wait, (50, 99)), "max": float(wait.max()) if len(wait) else None},
             "overruns": int(np.count_nonzero(late + comp > period_us)) if self.mode == "realtime" else 0,
+            # where the ticks' time went (_TickAccount) and what the overruns owe to it
+            "tick_account_us": _account(a, late, wait, comp, period_us, self.mode == "realtime"),
             "missed_cycles": int(getattr(self, "missed", 0)),
             "host_stalls": sum(1 for e in self.events if e["kind"] == "host_stall"),
             "host_stall_ms": float(sum(e["stall_ms"] for e in self.events if e["kind"] == "host_stall")),

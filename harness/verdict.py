@@ -231,8 +231,15 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
             for key in ("overruns", "missed_cycles"):
                 c = t.get(key)
                 if c is not None and c * 10_000 / n > OVERRUNS_PER_10K:
+                    why = ""
+                    acct = t.get("tick_account_us") or {}
+                    if key == "overruns" and "overruns_host" in acct:
+                        # what the kernel's accounting of the tick thread says they owe to
+                        why = ("; by cause: " + ", ".join(f"{acct['overruns_' + c]} {c}" for c in
+                                                         ("host", "queued", "carried", "own"))
+                               + " (docs/realtime.md, Tick account)")
                     reasons["degraded"].append(f"{p}: {c} {key.replace('_', ' ')} in {n} ticks "
-                                               f"(> {OVERRUNS_PER_10K} per 10 000)")
+                                               f"(> {OVERRUNS_PER_10K} per 10 000){why}")
     # an overload makes the run degraded and qualifies every other reason (the stalls and
     # watchdogs may be its doing): it is listed first whatever the verdict
     reasons["degraded"] = overloads + reasons["degraded"]

@@ -1,5 +1,6 @@
 """The process shell's input side (common.runtime._Input), without Zenoh: a fake
 subscription delivers messages at chosen times."""
+import os
 import time
 
 import pytest
@@ -311,3 +312,74 @@ def test_input_latency_is_taken_after_the_drain():
             inp.drain()
             inp._select(0, 0)
         assert inp.used_latency_us >= 0, (call, inp.used_latency_us)
+
+
+# --------------------------------------------------------------------------- tick account
+def test_overruns_are_split_by_the_first_cause_that_explains_them():
+    """Hand-made ticks (period 1000 us): each overrun goes to the first of host (unaccounted),
+    queued, carried (own CPU fits), own (CPU alone over the period); on-time ticks to none."""
+    import numpy as np
+    #          late  wait  comp   cpu   queued unacc   expected
+    rows = [(   30,   10,   200,   190,     0,    20),  # on time
+            (  900,   10,   300,   200,    10,   900),  # host: 1210 - 900 = 310
+            (  100,   10,  1000,   300,   800,    10),  # queued: 1110 - 10 - 800 = 300
+            (  600,   10,   500,   400,    50,    10),  # carried: 1110 - 60 = 1050 > 1000, cpu 400
+            (   20,   10,  1500,  1400,    50,    30),  # own: cpu 1400 > 1000
+            (  500,   10,   499,   400,    50,    59)]  # late + comp = 999: on time
+    a = {c: np.array([r[i] for r in rows], dtype=float)
+         for i, c in enumerate(("lateness_us", "wait_us", "compute_us", "cpu_us", "queued_us",
+                                "unaccounted_us"))}
+    out = runtime._account(a, a["lateness_us"], a["wait_us"], a["compute_us"], 1000.0, True)
+    assert (out["overruns_host"], out["overruns_queued"], out["overruns_carried"],
+            out["overruns_own"]) == (1, 1, 1, 1)
+    assert out["cpu"]["max"] == 1400 and out["unaccounted"]["sum_ms"] == pytest.approx(1.029)
+    # lock-step: percentiles only; a record without the columns (older runs): no account
+    assert "overruns_host" not in runtime._account(a, a["lateness_us"], a["wait_us"], a["compute_us"],
+                                                   1000.0, False)
+    assert runtime._account({}, a["lateness_us"], a["wait_us"], a["compute_us"], 1000.0, True) is None
+
+
+CHILD_QUEUED = r"""
+import os, sys, time, threading, json
+sys.path.insert(0, sys.argv[1])
+from common import runtime
+os.sched_setaffinity(0, {0})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+go, done = threading.Event(), {}
+def hog():                       # higher priority on the same CPU: runs 30 ms of CPU at once
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))   # this thread only
+    go.wait()
+    t = time.thread_time_ns()
+    while time.thread_time_ns() - t < 30_000_000:
+        pass
+    done["cpu_ns"] = time.thread_time_ns() - t
+h = threading.Thread(target=hog)
+h.start()
+time.sleep(0.05)
+acct = runtime._TickAccount()
+start = time.monotonic_ns()
+go.set()                         # the hog is woken, preempts this thread at once
+t = time.thread_time_ns()
+while time.thread_time_ns() - t < 5_000_000:  # 5 ms of this thread's own CPU
+    pass
+h.join()
+cpu, q, u = acct.take(start, time.monotonic_ns())
+print(json.dumps({"cpu_us": cpu, "queued_us": q, "unacc_us": u, "hog_us": done["cpu_ns"] / 1e3}))
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs SCHED_FIFO (root) to make a thread wait deterministically")
+def test_time_a_higher_priority_thread_holds_the_cpu_is_counted_as_queued():
+    """One CPU, SCHED_FIFO: while a higher-priority thread burns 30 ms of CPU, the measured
+    thread is runnable and cannot run, so its run delay (queued) covers that time; its own
+    CPU time covers its own 5 ms of work. A child process: the test runner stays ordinary."""
+    import json
+    import subprocess
+    import sys
+    from conftest import ROOT
+    r = subprocess.run([sys.executable, "-c", CHILD_QUEUED, str(ROOT)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    v = json.loads(r.stdout)
+    assert v["cpu_us"] >= 5000 and v["cpu_us"] < v["hog_us"], v
+    assert v["queued_us"] >= 0.9 * v["hog_us"], v

@@ -314,3 +314,14 @@ def test_an_overloaded_process_is_named_first_under_any_verdict():
     assert v == "host_stall" and "overloaded" in why[0] and "during a host stall" in why[1]
     # lock-step runs as fast as it can: no overload there
     assert d(events=[], metas=slow, mode="lockstep", partial=False)[0] == "ok"
+
+
+def test_a_degraded_overrun_count_names_its_causes():
+    ok = {p: _meta() for p in ("plant", "slave", "master")}
+    m = _meta(overruns=40)
+    m["timing"]["tick_account_us"] = {"overruns_host": 25, "overruns_queued": 9, "overruns_carried": 4,
+                                      "overruns_own": 2}
+    v, why = verdict.decide(events=[], metas={**ok, "master": m}, mode="realtime", partial=False)
+    assert v == "degraded"
+    assert why == ["master: 40 overruns in 10000 ticks (> 10 per 10 000); by cause: 25 host, 9 queued, "
+                   "4 carried, 2 own (docs/realtime.md, Tick account)"]
