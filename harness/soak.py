@@ -80,6 +80,10 @@ class SoakConfig:
 # =========================================================================== reading a run
 
 
+#: the causes of an overrun, in the order they are tried (common.runtime._account)
+OVERRUN_CAUSES = ("host", "queued", "carried", "own")
+
+
 def _num(v):
     """A finite float/int or None."""
     if isinstance(v, bool) or v is None:
@@ -112,7 +116,13 @@ def summarize_run(run_dir: Path, rc, floor_p99_us=None, name: str | None = None)
                     "lateness_max_us": _num(lat.get("max")), "overruns": _num(t.get("overruns")),
                     "missed_cycles": _num(t.get("missed_cycles")), "host_stalls": _num(t.get("host_stalls")),
                     "p99_vs_floor_p99": bench.ratio(lat.get("p99"), floor_p99_us)}
-        cpu = (_read_json(run_dir / f"meta_{p}.json") or {}).get("cpu") or {}
+        meta = _read_json(run_dir / f"meta_{p}.json") or {}
+        cpu = meta.get("cpu") or {}
+        acct = (meta.get("timing") or {}).get("tick_account_us") or {}
+        # the overruns by cause (docs/realtime.md, Tick account), None for older runs
+        procs[p]["overruns_by_cause"] = ({c: acct[f"overruns_{c}"] for c in OVERRUN_CAUSES}
+                                         if "overruns_host" in acct else None)
+        procs[p]["queued_p50_us"] = _num((acct.get("queued") or {}).get("p50"))
         procs[p]["cpu_us_per_tick"] = _num(cpu.get("process_us_per_tick"))
         procs[p]["tick_thread_cpu_us_per_tick"] = _num(cpu.get("tick_thread_us_per_tick"))
         for link, i in sorted((t.get("inputs") or {}).items()):
@@ -288,13 +298,17 @@ def render_markdown(soak: dict, image: str | None) -> str:
             why = "; ".join(r["verdict_reasons"] or []) or r["judged_by"]
             L.append(f"- {r['run']}: {r['verdict'] or NA} (exit {r['exit_code']}): {why}")
     L += ["", "## Timing per process", "",
-          "| run | process | lateness p50 µs | p99 µs | max µs | p99 / floor p99 | overruns | missed cycles | host stalls |",
-          "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+          "| run | process | lateness p50 µs | p99 µs | max µs | p99 / floor p99 | overruns | "
+          + " / ".join(OVERRUN_CAUSES) + " | queued p50 µs | missed cycles | host stalls |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         for p, t in r["processes"].items():
+            by = t.get("overruns_by_cause")
             L.append(f"| {r['run']} | {p} | {fmt(t['lateness_p50_us'], 'us')} | {fmt(t['lateness_p99_us'], 'us')} | "
                      f"{fmt(t['lateness_max_us'], 'us')} | {fmt(t['p99_vs_floor_p99'], 'ratio')} | "
-                     f"{fmt(t['overruns'], 'int')} | {fmt(t['missed_cycles'], 'int')} | {fmt(t['host_stalls'], 'int')} |")
+                     f"{fmt(t['overruns'], 'int')} | {' / '.join(str(by[c]) for c in OVERRUN_CAUSES) if by else NA} | "
+                     f"{fmt(t.get('queued_p50_us'), 'us')} | "
+                     f"{fmt(t['missed_cycles'], 'int')} | {fmt(t['host_stalls'], 'int')} |")
     L += ["", "## Over the runs", "", "| figure | median | min | max | runs |", "|---|---:|---:|---:|---:|"]
     for label, a in soak["aggregate"].items():
         k = _kind_of(label)

@@ -201,6 +201,11 @@ def _fake_run(d: Path, *, new_fields: bool, rc: int, p99=(100.0, 200.0, 300.0), 
                  events=[{"tick": 5, "t_s": 0.005, "process": "slave", "kind": "missed_cycles", "cause": "x"}])
     (d / "metrics.json").write_text(json.dumps(m))
     (d / "run.json").write_text(json.dumps({"mode": "realtime", "timing": timing}))
+    if new_fields:                  # the tick account of the processes' own summaries
+        for i, p in enumerate(timing):
+            acct = {"queued": {"p50": 10.0 * i}, "overruns_host": i, "overruns_queued": 2 * i,
+                    "overruns_carried": 3, "overruns_own": 0}
+            (d / f"meta_{p}.json").write_text(json.dumps({"timing": {"tick_account_us": acct}}))
 
 
 def test_tabulation_with_and_without_the_newer_fields(tmp_path):
@@ -231,6 +236,11 @@ def test_tabulation_with_and_without_the_newer_fields(tmp_path):
     assert runs["run-02"]["verdict"] == "degraded (not ok)" and runs["run-02"]["missed cycles"] == "3"
     per = {(r["run"], r["process"]): r for r in _md_table(md, "Timing per process")}
     assert per[("run-01", "slave")]["host stalls"] == "n/a" and per[("run-02", "slave")]["host stalls"] == "0"
+    # overruns by cause (host / queued / carried / own) from meta_<process>.json, n/a without it
+    assert per[("run-02", "slave")]["host / queued / carried / own"] == "2 / 4 / 3 / 0"
+    assert per[("run-02", "slave")]["queued p50 µs"] == soak.fmt(20.0, "us")
+    assert per[("run-01", "slave")]["host / queued / carried / own"] == "n/a"
+    assert new["processes"]["plant"]["overruns_by_cause"] == {"host": 1, "queued": 2, "carried": 3, "own": 0}
     assert "- run-02: degraded (exit 5): slave: overruns" in md
 
 
