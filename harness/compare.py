@@ -118,7 +118,8 @@ def _ticks_text(label: str, t: np.ndarray, first: bool) -> str:
 
 
 def _signal_diff(x: np.ndarray, y: np.ndarray) -> tuple[float, int | None]:
-    """Largest |x - y| (NaN == NaN is 0, NaN vs a number is inf) and its index."""
+    """Largest |x - y| (NaN == NaN is 0, NaN vs a number is inf, an infinity equals itself
+    and differs by inf from anything else) and its index."""
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     if len(x) == 0:
@@ -129,6 +130,7 @@ def _signal_diff(x: np.ndarray, y: np.ndarray) -> tuple[float, int | None]:
     d = np.where(nx & ny, 0.0, d)
     d = np.where(nx ^ ny, np.inf, d)
     d = np.where(np.isnan(d), np.inf, d)          # inf - inf
+    d = np.where(x == y, 0.0, d)                  # ... unless it is the same infinity
     i = int(np.argmax(d))
     return float(d[i]), i
 

@@ -244,3 +244,22 @@ def test_real_reference_record(tmp_path, capsys):
                                            "B has 150 (0..149); 150 missing in B"), lines[0]
     rc, lines, _ = _run(capsys, ref, cut, "--window", ":150")
     assert rc == 0, lines[:2]
+
+
+def test_an_infinity_equals_itself_but_nothing_else(ref, tmp_path, capsys):
+    """A diverged run compared with itself is identical: -inf == -inf (inf - inf is NaN, which
+    must not count as a difference); +inf against -inf or against a number differs by inf."""
+    a = _arrays()
+    a["lambda_hat_n"] = a["lambda_hat_n"].copy()
+    a["lambda_hat_n"][10] = -np.inf
+    a["lambda_hat_n"][11] = np.inf
+    r1 = _write(tmp_path / "r1", a)
+    r2 = _write(tmp_path / "r2", {c: v.copy() for c, v in a.items()})
+    rc, lines, _ = _run(capsys, r1, r2)
+    assert rc == 0 and lines[0].startswith("IDENTICAL"), lines
+    b = {c: v.copy() for c, v in a.items()}
+    b["lambda_hat_n"][11] = -np.inf
+    rc, lines, _ = _run(capsys, r1, _write(tmp_path / "r3", b), "--atol", "1e3")
+    assert rc == 1 and "worst lambda_hat_n: inf at tick 11" in lines[0], lines[0]
+    rc, lines, _ = _run(capsys, ref, r2, "--atol", "1e3")
+    assert rc == 1 and "worst lambda_hat_n: inf at tick 10" in lines[0], lines[0]
