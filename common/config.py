@@ -293,7 +293,8 @@ class Master(_S, kw_only=True):
     """``kind = "ideal"``: the closed loop (62) of a dynamically cancelled master pinned to
     its virtual surface (docs/model.md).  ``kind = "literal"`` and ``"physical"``: a device
     with its own dynamics (1) driven by the human (34), lambda_v from (30), the master
-    torque (31) from measured positions and velocities only (docs/master.md).
+    torque (31) from measured positions and velocities only (docs/master.md); on arms other
+    than the 2-link paper arm the device is the slave arm's own model (docs/master.md §7).
 
     Variant keys (literal/physical only; unset: the kind's default):
     ``update`` of (30) per tick: "explicit" (``iterations`` steps on the estimated
@@ -554,8 +555,6 @@ class Scenario(_S, kw_only=True):
               f"needs {dim} entries (the arm's task space)")
         _need(n >= dim, "arm", f"{n} joints cannot move the tip in a {dim}-D task space")
         if not self.is_paper_arm:
-            _need(self.master.kind == "ideal", "master.kind",
-                  'only "ideal" for arms other than the 2-link planar one')
             _need(self.master.arm is None, "master.arm", "the n-joint master is the slave arm")
             _need(self.scheme.kind == "paper", "scheme.kind",
                   f'"{self.scheme.kind}" is written for the 2-link planar arm (docs/schemes.md); '

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 from common.initial import initial_conditions
 from master_proc.master import IdealMaster
-from master_proc.physical import make_master
+from master_proc.kinds import make_master
 from plant_proc.engine import make_plant
 from plant_proc.plant import ContactPlant
 from slave_proc.controller import SlaveController, make_slave_controller

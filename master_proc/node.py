@@ -3,7 +3,7 @@
 Ports: in ``slave_feedback`` (``schema.SlaveFeedback``), out ``master_command``
 (``schema.MasterCommand``).  Period: ``run.period_s``; ticks 0..N: tick k >= 1 consumes
 FB[k-1-d_sm] for tick k-1 (record row k-1); k < N publishes MC[k].  The device is the
-scenario's ``master.kind`` (``physical.make_master``).
+scenario's ``master.kind`` (``kinds.make_master``).
 
 Safety: feedback lost (``safety.master_feedback_timeout_ticks``) or the slave reporting its
 safe state: no force is rendered (the human moves the master freely) until feedback returns.
@@ -15,7 +15,7 @@ from common.initial import initial_conditions
 from common.nodes import InputSpec, Node
 from common.schema import SlaveFeedback
 
-from .physical import make_master
+from .kinds import make_master
 from .schemes import SchemeMaster
 
 

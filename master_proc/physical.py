@@ -80,6 +80,17 @@ VARIANTS = {
 }
 
 
+def variant_kwargs(m) -> dict:
+    """The device keywords of a scenario's ``[master]``: the kind's defaults (``VARIANTS``)
+    with the keys the scenario sets."""
+    v = dict(VARIANTS[m.kind])
+    for key in ("update", "iterations", "inertia_compensation"):
+        if getattr(m, key) is not None:
+            v[key] = getattr(m, key)
+    return dict(v, human_normal_damping=m.human_normal_damping_ns_m, accel_filter_hz=m.accel_filter_hz,
+                substeps=m.device_substeps, kind=m.kind)
+
+
 class PhysicalMasterState(NamedTuple):
     q: Vec              # device joint positions [rad]
     qd: Vec             # device joint velocities [rad/s]
@@ -114,18 +125,27 @@ class PhysicalMaster:
                  substeps: int = 1, kind: str = "physical"):
         if arm.n != 2:
             raise ValueError("the master is written for 2-link arms")
+        self._configure(arm, dt, kind, k_Fh, k_Fih, k_Fv, k_Fiv, eta, alpha, xi, wn, path, force,
+                        update, iterations, inertia_compensation, human_normal_damping,
+                        accel_filter_hz, substeps)
+        self.dim = 2
+        self.Kp, self.Kv, self.Ki = tuple(K_ph), tuple(K_vh), tuple(K_ih)
+        self.elbow = -1 if elbow == "up" else 1
+
+    def _configure(self, arm, dt, kind, k_Fh, k_Fih, k_Fv, k_Fiv, eta, alpha, xi, wn, path, force,
+                   update, iterations, inertia_compensation, human_normal_damping,
+                   accel_filter_hz, substeps):
+        """The gains and the variant, checked (shared with ``PhysicalMasterN``)."""
         if update not in ("explicit", "iterated", "implicit"):
             raise ValueError(f"unknown update {update!r}")
         if update == "implicit" and k_Fv <= 0.0:
             raise ValueError("master.update = 'implicit' needs master.k_Fv > 0")
-        self.arm, self.n, self.dt, self.kind, self.dim = arm, arm.n, dt, kind, 2
-        self.Kp, self.Kv, self.Ki = tuple(K_ph), tuple(K_vh), tuple(K_ih)
+        self.arm, self.n, self.dt, self.kind = arm, arm.n, dt, kind
         self.kFh, self.kFih, self.kFv, self.kFiv = k_Fh, k_Fih, k_Fv, k_Fiv
         self.eta = eta
         self.fa = 1.0 - math.exp(-eta * dt)
         self.alpha, self.xi, self.wn = alpha, xi, wn
         self.path, self.force = path, force
-        self.elbow = -1 if elbow == "up" else 1
         self.update, self.iterations = update, int(iterations)
         self.cH = float(inertia_compensation)
         self.bh = float(human_normal_damping)
@@ -138,23 +158,15 @@ class PhysicalMaster:
     def from_scenario(cls, sc):
         from common import config
         h, m = sc.human, sc.master
-        kind = m.kind
-        v = dict(VARIANTS[kind])
-        for key in ("update", "iterations", "inertia_compensation"):
-            if getattr(m, key) is not None:
-                v[key] = getattr(m, key)
         if m.arm is not None:
             arm = m.arm.build()
-        elif kind == "physical":
+        elif m.kind == "physical":
             arm = config.Arm(**HAPTIC_DEVICE).build()
         else:                                       # literal: the paper's master = slave arm
             arm = sc.arm.build()
         return cls(arm, h.K_ph, h.K_vh, h.K_ih, h.k_Fh, h.k_Fih, m.k_Fv, m.k_Fiv, m.eta_per_s,
                    m.alpha_v, m.xi, m.omega_n_rad_s, make_path(h.path), DesiredForce(h.force),
-                   h.elbow, sc.run.period_s, update=v["update"], iterations=v["iterations"],
-                   inertia_compensation=v["inertia_compensation"],
-                   human_normal_damping=m.human_normal_damping_ns_m,
-                   accel_filter_hz=m.accel_filter_hz, substeps=m.device_substeps, kind=kind)
+                   h.elbow, sc.run.period_s, **variant_kwargs(m))
 
     def initial(self, q0: Vec, x_s0: Vec) -> PhysicalMasterState:
         z = (0.0,) * self.n
@@ -164,6 +176,21 @@ class PhysicalMaster:
     def output(self, st: PhysicalMasterState, k: int) -> MasterCommand:
         """The master command of tick k: the device's measured pose (no feedthrough)."""
         return master_command(self.arm, st.q, st.qd, self.force(k * self.dt))
+
+    def multiplier(self, lam: float, phi: float, phid: float, phidd: float, g: float | None = None) -> float:
+        """lambda_v of the tick by the variant's update of (30), from last tick's ``lam``:
+        ``explicit`` (``g`` None): ``iterations`` steps with the measured phidd; ``iterated``:
+        steps with the predicted phidd(lambda) = phidd - g lambda; ``implicit``: its fixed point."""
+        a, xi, wn = self.alpha, self.xi, self.wn
+        if g is None:
+            for _ in range(self.iterations):
+                lam = bayo_avello_step(lam, phi, phid, phidd, a, xi, wn)
+            return lam
+        if self.update == "implicit":
+            return (phidd + 2.0 * xi * wn * phid + wn * wn * phi) / g
+        for _ in range(self.iterations):
+            lam = bayo_avello_step(lam, phi, phid, phidd - g * lam, a, xi, wn)
+        return lam
 
     # ------------------------------------------------------------------ one tick
     def step(self, st: PhysicalMasterState, fb: SlaveFeedback, k: int, render: bool = True):
@@ -209,9 +236,7 @@ class PhysicalMaster:
                 ax1 = J10 * af0 + J11 * af1 + c1
                 phi, phid, phidd = virtual_surface((jx, jy), (jdx, jdy), (xm, ym), (xdm0, xdm1),
                                                    (ax0, ax1), (sa0, sa1), (xds0, xds1), (xdds0, xdds1))
-                lam = st.lam_v
-                for _ in range(self.iterations):
-                    lam = bayo_avello_step(lam, phi, phid, phidd, self.alpha, self.xi, self.wn)
+                lam = self.multiplier(st.lam_v, phi, phid, phidd)
             else:
                 # predicted joint acceleration at lambda = 0 and its sensitivity to lambda
                 p0 = (H11 * (tb0 - N0) - H01 * (tb1 - N1)) / detH + eh0
@@ -222,13 +247,7 @@ class PhysicalMaster:
                 ax1 = J10 * p0 + J11 * p1 + c1
                 phi, phid, phidd0 = virtual_surface((jx, jy), (jdx, jdy), (xm, ym), (xdm0, xdm1),
                                                     (ax0, ax1), (sa0, sa1), (xds0, xds1), (xdds0, xdds1))
-                if self.update == "implicit":
-                    lam = (phidd0 + 2.0 * self.xi * self.wn * phid + self.wn * self.wn * phi) / g
-                else:
-                    lam = st.lam_v
-                    for _ in range(self.iterations):
-                        lam = bayo_avello_step(lam, phi, phid, phidd0 - g * lam, self.alpha,
-                                               self.xi, self.wn)
+                lam = self.multiplier(st.lam_v, phi, phid, phidd0, g)
                 phidd = phidd0 - g * lam
         else:
             phi = jx * (xm - sa0) + jy * (ym - sa1)
@@ -297,16 +316,6 @@ class PhysicalMaster:
         return (IdealMaster.diag_columns(self)
                 + [f"tau_m_nm_{i}" for i in range(n)] + [f"qd_m_rad_s_{i}" for i in range(n)]
                 + ["phid_v_m_s", "phidd_v_m_s2"])
-
-
-def make_master(sc):
-    """The master of a scenario by ``master.kind``."""
-    if not sc.is_paper_arm:
-        from .master import IdealMasterN
-        return IdealMasterN.from_scenario(sc)
-    if sc.master.kind == "ideal":
-        return IdealMaster.from_scenario(sc)
-    return PhysicalMaster.from_scenario(sc)
 
 
 # ---------------------------------------------------------------------- linear analysis

@@ -228,7 +228,7 @@ def test_message_types_are_sized_to_the_arm():
     assert e.value.reason == "size"
 
 
-@pytest.mark.parametrize("name, ticks", [("planar3", 80), ("panda_plane", 40)])
+@pytest.mark.parametrize("name, ticks", [("planar3", 80), ("panda_plane", 40), ("planar3_physical", 80)])
 def test_lockstep_three_processes_equal_the_reference_for_other_arms(name, ticks, tmp_path):
     """`teleop start --mode lockstep` of an n-joint arm (3 joints planar; 7 joints, 3-D task
     space) equals the in-process reference bit for bit, with nothing rejected."""
