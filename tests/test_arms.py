@@ -178,7 +178,9 @@ def test_shipped_scenarios_load():
     (lambda d: d["surface"].update(axis=[0.0, 0.0, 1.0]), "axis"),          # not used by a plane
     (lambda d: d["slave"]["estimator"].update(initial_gradient=[0.0, 1.0]), "initial_gradient"),
     (lambda d: d["slave"]["controller"].update(K_ps=[1.0] * 6), "slave.controller.K_ps"),
-    (lambda d: d["master"].update(kind="physical"), "master.kind"),
+    (lambda d: d["master"].update(kind="hydraulic"), "master.kind"),
+    (lambda d: d["master"].update(kind="physical", arm=dict(lengths_m=[0.4, 0.4], masses_kg=[1.0, 1.0])),
+     "master.arm"),                                   # the n-joint device is the slave arm
     (lambda d: d["human"]["path"].update(kind="arc", center_m=[0.5, 0.0, 0.35]), "kind"),
 ])
 def test_bad_urdf_and_surface_keys_are_named(panda_dict, edit, key):
