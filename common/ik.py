@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .linalg import spd_solve
+from .linalg import not_positive_definite, spd_solver
 
 
 class RedundantIK:
@@ -35,8 +35,20 @@ class RedundantIK:
         self._xq = None                  # the next call's seed is usually that solution
 
     def _pinv_times(self, J, v):
-        """J^+ v without forming J^+ (one m x m Cholesky solve)."""
-        return J.T @ spd_solve(J @ J.T + self._mu2I, v)
+        """J^+ v without forming J^+ (one m x m Cholesky solve).  ``ndarray.dot`` in place
+        of ``@`` here and in ``solve``: the same BLAS calls (the same numbers, bit for
+        bit), at about half the per-call cost on these small arrays."""
+        a = J.dot(J.T)
+        a += self._mu2I
+        dposv = self._dposv
+        if dposv is None:
+            dposv = self._dposv = spd_solver()
+        _, y, info = dposv(a, v)
+        if info:
+            raise not_positive_definite(info)
+        return J.T.dot(y)
+
+    _dposv = None       # LAPACK dposv, on first use
 
     def _solved(self, q, xq, J):
         self._key, self._xq, self.last_J = q.tobytes(), xq, J
@@ -51,16 +63,17 @@ class RedundantIK:
         xq, J = (self._xq, self.last_J) if q.tobytes() == self._key else arm.fkj(q)
         if self.k0:     # the null-space step and the first Newton step in one solve:
             d = self.k0 * (self.q_rest - q)          # (I - J^+ J) d + J^+ e = d + J^+ (e - J d)
-            q = q + d + self._pinv_times(J, (x - xq) - J @ d)
+            q = q + d + self._pinv_times(J, (x - xq) - J.dot(d))
             xq, J = arm.fkj(q)
+        tol2 = self.tol * self.tol
         for _ in range(self.max_iter):
             err = x - xq
-            if float(err @ err) <= self.tol * self.tol:
+            if err.dot(err) <= tol2:
                 return self._solved(q, xq, J)
             q = q + self._pinv_times(J, err)
             xq, J = arm.fkj(q)
         err = x - xq
-        if float(err @ err) <= (1e3 * self.tol) ** 2:
+        if err.dot(err) <= (1e3 * self.tol) ** 2:
             return self._solved(q, xq, J)
         raise ValueError(f"no inverse kinematics for the tip at {tuple(np.round(x, 4))} m "
                          f"(residual {np.sqrt(err @ err):.3g} m)")

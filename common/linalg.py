@@ -133,8 +133,19 @@ def spd_solve(a, b):
     several right-hand sides as columns.  Only the upper triangle of ``a`` is read."""
     _, x, info = (_dposv or _lapack())(a, b)
     if info != 0:
-        raise ZeroDivisionError(f"matrix not positive definite (LAPACK dposv info {info})")
+        raise not_positive_definite(info)
     return x
+
+
+def not_positive_definite(info: int) -> ZeroDivisionError:
+    """The error of a failed dposv (``info`` != 0)."""
+    return ZeroDivisionError(f"matrix not positive definite (LAPACK dposv info {info})")
+
+
+def spd_solver():
+    """LAPACK dposv itself, ``(c, x, info) = dposv(a, b)``, for hot loops that check
+    ``info`` (``not_positive_definite``) without ``spd_solve``'s extra call."""
+    return _dposv or _lapack()
 
 
 _dposv = None

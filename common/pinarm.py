@@ -61,6 +61,7 @@ class PinArm:
         gv = (0.0, 0.0, -float(gravity)) if gravity_vector is None else gravity_vector
         self.model.gravity.linear = np.array(gv, dtype=float)
         self._zero = np.zeros(self.n)
+        self._drift = np.zeros(1)        # contact_accel's right-hand side of the constraint
         M = _crba(self.model, self.data, pin.neutral(self.model) + 0.5)
         self._crba_full = bool(np.array_equal(M, M.T))  # Pinocchio >= 3 fills both triangles
         self._upper = np.triu(np.ones((self.n, self.n)))          # CRBA fills the upper triangle
@@ -81,9 +82,12 @@ class PinArm:
 
     def fkj(self, q):
         """(x [m], J [m/rad]) at q."""
-        model, data = self.model, self.data
+        model, data, fid = self.model, self.data, self.fid
         _jacobians(model, data, np.asarray(q, dtype=float))
-        return self._tip(_placement(model, data, self.fid), _frame_jacobian(model, data, self.fid, _LWA))
+        oMf = _placement(model, data, fid)
+        if self._has_offset:
+            return self._tip(oMf, _frame_jacobian(model, data, fid, _LWA))
+        return oMf.translation.copy(), _frame_jacobian(model, data, fid, _LWA)[:3]
 
     def fk(self, q) -> tuple[float, ...]:
         return tuple(self.fkj(q)[0].tolist())
@@ -113,14 +117,14 @@ class PinArm:
         accelerations at qdd = 0 of data are up to date."""
         model, data, fid = self.model, self.data, self.fid
         oMf = _placement(model, data, fid)
+        if not self._has_offset:
+            return (oMf.translation.copy(), _frame_jacobian(model, data, fid, _LWA)[:3],
+                    _classical_acc(model, data, fid, _LWA).linear.copy())
         x, J = self._tip(oMf, _frame_jacobian(model, data, fid, _LWA))
         acc = _classical_acc(model, data, fid, _LWA)
-        jdq = acc.linear.copy()
-        if self._has_offset:
-            w = _frame_velocity(model, data, fid, _LWA).angular
-            r = oMf.rotation @ self.offset
-            jdq = jdq + np.cross(acc.angular, r) + np.cross(w, np.cross(w, r))
-        return x, J, jdq
+        w = _frame_velocity(model, data, fid, _LWA).angular
+        r = oMf.rotation @ self.offset
+        return x, J, acc.linear + np.cross(acc.angular, r) + np.cross(w, np.cross(w, r))
 
     # The constrained plant's evaluation in two calls: ``contact_terms`` runs Pinocchio's
     # computeAllTerms (H, C qd + g, joint Jacobians and the kinematics at (q, qd, 0), the
@@ -135,7 +139,8 @@ class PinArm:
     def contact_accel(self, qd, tau, jphi, drift: float):
         """(qdd, lambda) of H qdd + N = tau + jphi^T lambda with jphi qdd = -drift (one
         scalar constraint, jphi 1 x n) at the (q, qd) of the last ``contact_terms``."""
-        qdd = _kkt(self.model, self.data, tau - self.d * qd, jphi[None], np.array((drift,)))
+        self._drift[0] = drift
+        qdd = _kkt(self.model, self.data, tau - self.d * qd, jphi[None], self._drift)
         return qdd, float(self.data.lambda_c[0])
 
     def gravity(self, q):

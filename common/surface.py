@@ -218,7 +218,7 @@ class Plane3(_Spatial):
         self._H = np.zeros((3, 3))
 
     def evaln(self, x):
-        return float(self.n @ (np.asarray(x) - self.p)), self.n.copy(), self._H
+        return float(self.n.dot(np.asarray(x) - self.p)), self.n.copy(), self._H
 
     def closest_point(self, x):
         x = np.asarray(x, dtype=float)

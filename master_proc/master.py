@@ -208,9 +208,9 @@ def tangent_normal_velocity(jv, jj: float, Kv, r, v_n: float):
     P = Jhat_v^+ Jhat_v, Q = I - P, Jhat_v^+ = jv^T / jj (jj = |jv|^2) and K_vh = diag(Kv),
     in closed form (O(n), no matrix): multiplied by jv the system reads jv u = v_n, so
     K_vh u = y + c jv^T with y = Q r + Jhat_v^+ v_n and c fixed by that row."""
-    y = r + jv * ((v_n - float(jv @ r)) / jj)
+    y = r + jv * ((v_n - float(jv.dot(r))) / jj)
     yk, jk = y / Kv, jv / Kv
-    return yk + jk * ((v_n - float(jv @ yk)) / float(jv @ jk))
+    return yk + jk * ((v_n - float(jv.dot(yk))) / float(jv.dot(jk)))
 
 
 class IdealMasterN(IdealMaster):
@@ -253,7 +253,7 @@ class IdealMasterN(IdealMaster):
     def output(self, st, k: int) -> MasterCommand:
         x, J = self.arm.fkj(st.q)
         self._out = (st.q.tobytes(), x, J)       # the next step starts from this state
-        return MasterCommand(tuple(x.tolist()), tuple((J @ st.qd).tolist()), self.force(k * self.dt))
+        return MasterCommand(tuple(x.tolist()), tuple(J.dot(st.qd).tolist()), self.force(k * self.dt))
 
     def _intent(self, st, k: int):
         """The human's desired x_d, lambda_sd, q_d = IK(x_d) (seeded with the last q_d,
@@ -277,15 +277,15 @@ class IdealMasterN(IdealMaster):
         key, xm, Jm = self._out
         if key != st.q.tobytes():
             xm, Jm = arm.fkj(st.q)
-        jv = jhat @ Jm                                                   # Jhat_v
-        jj = float(jv @ jv)
+        jv = jhat.dot(Jm)                                                # Jhat_v
+        jj = float(jv.dot(jv))
         e = st.q - q_d
         pe, ie = self.Kp * e, self.Ki * st.int_e
         r = self.Kv * qd_d - pe - ie
         xs = np.asarray(fb.x_s, dtype=float)
         dxs = xs - st.x_sa
         if render:
-            v_n = self.eta * float(jhat @ dxs)                            # Jhat xd_sa
+            v_n = self.eta * float(jhat.dot(dxs))                            # Jhat xd_sa
             u = tangent_normal_velocity(jv, jj, self.Kv, r, v_n)
         else:
             u = r / self.Kv
@@ -293,12 +293,12 @@ class IdealMasterN(IdealMaster):
         x_sa_n = st.x_sa + self.fa * dxs
         if render:                                                       # pin to the virtual surface
             xn, Jn = arm.fkj(qn)
-            g = jhat @ Jn
-            qn = qn - g * (float(jhat @ (xn - x_sa_n)) / float(g @ g))
-        phi_v = float(jhat @ (xm - st.x_sa))                             # (26)
+            g = jhat.dot(Jn)
+            qn = qn - g * (float(jhat.dot(xn - x_sa_n)) / float(g.dot(g)))
+        phi_v = float(jhat.dot(xm - st.x_sa))                             # (26)
         h = pe + self.Kv * (u - qd_d) + ie                               # human torque (34)
         fh = self.kFh * (lam_v - lam_sd) + self.kFih * st.dF_vd
-        tau_h = h - jv * (float(jv @ h) / jj) + jv * fh
+        tau_h = h - jv * (float(jv.dot(h)) / jj) + jv * fh
         gdt = dt if render else 0.0
         new = MasterStateN(qn, (qn - st.q) / dt, st.int_e + dt * e, st.dF_vd + gdt * (lam_v - lam_sd),
                            st.dF_vs + gdt * (lam_v - lam_hat), x_sa_n, q_d)

@@ -241,6 +241,10 @@ class ContactPlantN(ContactPlant):
                     release_threshold)
         self._flat = bool(getattr(surface, "flat", False))      # Hess(phi) = 0 everywhere
         self._kkt = hasattr(arm, "contact_accel")              # a Pinocchio arm
+        # RK4's step factors h/2, h, h/6 as n-vectors: an array times an array is the same
+        # product per element as a Python float times an array, without numpy's conversion
+        # of the scalar on every call
+        self._steps = tuple(np.full(self.n, f) for f in (0.5 * self.h, self.h, self.h / 6.0))
 
     def initial(self, q0) -> PlantState:
         x = self.arm.fk(q0)
@@ -262,19 +266,19 @@ class ContactPlantN(ContactPlant):
         else:
             H, N, x, J, jdq = self.arm.dyn(q, v)
         phi, g, Hs = self.surf.evaln(x)
-        jphi = g @ J
-        phid = float(jphi @ v)
-        gj, curv = float(g @ jdq), 0.0                         # n^T Jdot qd, xd^T Hess(phi) xd
+        jphi = g.dot(J)                   # ndarray.dot: the same BLAS calls as @, cheaper
+        phid = float(jphi.dot(v))
+        gj, curv = float(g.dot(jdq)), 0.0                      # n^T Jdot qd, xd^T Hess(phi) xd
         if not self._flat:
-            xd = J @ v
-            curv = float(xd @ Hs @ xd)
+            xd = J.dot(v)
+            curv = float(xd.dot(Hs).dot(xd))
         if self._kkt:                                          # drift = phidd - J_phi qdd
             drift = gj + curv + self.a2 * phid + self.b2 * phi
             a, lam = self.arm.contact_accel(v, tau, jphi, drift)
             return a, lam, (x, phi, g, phid)
         W = spd_solve(H, np.array((tau - N, jphi)).T)        # both solves on one factorisation
         a, w = W[:, 0], W[:, 1]
-        lam = -(float(jphi @ a) + gj + curv + self.a2 * phid + self.b2 * phi) / float(jphi @ w)
+        lam = -(float(jphi.dot(a)) + gj + curv + self.a2 * phid + self.b2 * phi) / float(jphi.dot(w))
         return a + w * lam, lam, (x, phi, g, phid)
 
     def constrained_accel(self, q, qd, tau, contact: bool = True):
@@ -287,8 +291,7 @@ class ContactPlantN(ContactPlant):
         tau = np.asarray(tau, dtype=float)
         lam_start, ev0 = 0.0, None
         acc = self._accel_n
-        h = self.h
-        h2, h6 = 0.5 * h, h / 6.0
+        h2, h, h6 = self._steps
         for i in range(self.m):
             q, v, a, lam, ev, contact = self._first_stage(acc, self._project_n, q, v, tau, contact)
             if i == 0:
@@ -299,8 +302,8 @@ class ContactPlantN(ContactPlant):
             c, _, _ = acc(q + h2 * u, w, tau, contact)
             z = v + h * c
             d, _, _ = acc(q + h * w, z, tau, contact)
-            q = q + h6 * (v + 2.0 * u + 2.0 * w + z)
-            v = v + h6 * (a + 2.0 * b + 2.0 * c + d)
+            q = q + h6 * (v + (u + u) + (w + w) + z)      # 2 x = x + x exactly
+            v = v + h6 * (a + (b + b) + (c + c) + d)
             if not contact and self.surf.phi(self.arm.fk(q)) < 0.0:
                 q, v = self._project_n(q, v, 3)
                 contact = True
@@ -341,12 +344,12 @@ class ContactPlantN(ContactPlant):
         for _ in range(newton):
             x, J = self.arm.fkj(q)
             phi, g, _ = self.surf.evaln(x)
-            jphi = g @ J
-            q = q - jphi * (phi / float(jphi @ jphi))
+            jphi = g.dot(J)
+            q = q - jphi * (phi / float(jphi.dot(jphi)))
         H, _, x, J, _ = self.arm.dyn(q, v)
-        jphi = self.surf.evaln(x)[1] @ J
+        jphi = self.surf.evaln(x)[1].dot(J)
         w = spd_solve(H, jphi)
-        return q, v - w * (float(jphi @ v) / float(jphi @ w))
+        return q, v - w * (float(jphi.dot(v)) / float(jphi.dot(w)))
 
 
 class ContactPlantF(ContactPlantN):

@@ -182,13 +182,13 @@ class SlaveControllerN(SlaveController):
         q = np.asarray(q, dtype=float)
         H, N, xs, J, _ = self.arm.dyn(q, obs.q2hat, jdq=False)
         lam_hat, f = force_estimate_n(J, H, obs.z[0])                      # (18)
-        js = st.jhat @ J                                                   # (21)
-        jp = js / float(js @ js)
+        js = st.jhat.dot(J)                                                # (21)
+        jp = js / float(js.dot(js))
         q_sd, fails, qd_sd = self._desired(st, cmd)                        # (22)
         e = q - q_sd
         i = self.Ki * st.int_e
         lam_sd = cmd.lambda_sd
-        tau = (self._mKp * e - self.Kv * (obs.q2hat - qd_sd) - (i - jp * float(js @ i))
+        tau = (self._mKp * e - self.Kv * (obs.q2hat - qd_sd) - (i - jp * float(js.dot(i)))
                - js * lam_sd + jp * (self.kF * st.dFbar))                   # (23)
         if self.gcomp:
             tau = tau + self.arm.gravity(q)
@@ -197,7 +197,7 @@ class SlaveControllerN(SlaveController):
         jhat = self.est.step(st.jhat, f, lam_hat)                          # (19)
         obs_new = self.obs.step(obs, q, tau, H, N)                         # (13)-(17)
         jh, tl = st.jhat.tolist(), tau.tolist()     # Python floats (faster to record and send)
-        fb = SlaveFeedback(lam_hat, tuple(jh), tuple(xs.tolist()), tuple((J @ obs.q2hat).tolist()))
+        fb = SlaveFeedback(lam_hat, tuple(jh), tuple(xs.tolist()), tuple(J.dot(obs.q2hat).tolist()))
         zs = []
         for z in obs.z:
             zs += z.tolist()

@@ -49,9 +49,9 @@ class GradientEstimatorN:
             return jhat
         c = self.gamma * lam_hat / (lam_hat + self.eps)
         u = np.asarray(f, dtype=float) / lam_hat
-        ca = float(u @ jhat)
+        ca = float(u.dot(jhat))
         perp = jhat - ca * u
-        sa = float(np.sqrt(perp @ perp))
+        sa = math.sqrt(perp.dot(perp))
         if sa == 0.0:                 # aligned (nothing to turn) or exactly opposite (no plane)
             return u if ca > 0.0 else jhat
         a1 = 2.0 * math.atan(math.tan(0.5 * math.atan2(sa, ca)) * math.exp(-c * self.dt))

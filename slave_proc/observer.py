@@ -164,8 +164,8 @@ def force_estimate_f(jx, jy, H, z1) -> tuple[float, tuple[float, float]]:
 def force_estimate_n(J, H, z1):
     """(18) for n joints: the least-squares Cartesian force with J^T f = H zhat_1,
     f = (J J^T)^-1 J H zhat_1 (J^-T H zhat_1 when J is square), and lambda_hat = ||f||."""
-    f = spd_solve(J @ J.T, J @ (H @ z1))
-    return float(np.sqrt(f @ f)), f
+    f = spd_solve(J.dot(J.T), J.dot(H.dot(z1)))       # ndarray.dot: @'s BLAS calls, cheaper
+    return math.sqrt(f.dot(f)), f
 
 
 def force_estimate2(H00, H01, H11, J00, J01, J10, J11, z1) -> tuple[float, float, float]:

@@ -590,6 +590,40 @@ def test_ik_seeded_with_its_last_solution_reuses_its_kinematics_exactly():
         np.testing.assert_array_equal(warm.last_J, cold.last_J)
 
 
+def test_tip_without_offset_takes_the_general_formula_s_numbers_bit_for_bit():
+    """``fkj``, ``dyn`` and ``contact_terms`` of a tip without offset read the frame's
+    terms directly; the general offset formula (``_tip``, the Jdot qd cross terms) with a
+    zero offset gives the same numbers bit for bit, at random states."""
+    fast, general = _panda(), _panda()
+    general._has_offset = True               # the offset path, with offset (0, 0, 0)
+    rng = np.random.default_rng(23)
+    for _ in range(20):
+        q, qd = rng.uniform(-2.0, 2.0, 7), rng.uniform(-2.0, 2.0, 7)
+        for a, b in zip(fast.fkj(q), general.fkj(q)):
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(fast.dyn(q, qd), general.dyn(q, qd)):
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(fast.contact_terms(q, qd), general.contact_terms(q, qd)):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_ik_pseudo_inverse_is_the_spd_solve_s_bit_for_bit_and_refuses_a_non_spd_system():
+    """``RedundantIK._pinv_times`` (ndarray.dot, LAPACK dposv called directly) equals
+    J^T spd_solve(J J^T + mu^2 I, v) written with ``@`` bit for bit; a system that is not
+    positive definite raises ZeroDivisionError as ``spd_solve`` does."""
+    from common.ik import RedundantIK
+    from common.linalg import spd_solve
+    ik = RedundantIK(_panda(), (0.0,) * 7)
+    rng = np.random.default_rng(29)
+    for _ in range(200):
+        J, v = rng.normal(size=(3, 7)), rng.normal(size=3)
+        want = J.T @ spd_solve(J @ J.T + ik.mu2 * np.eye(3), v)
+        np.testing.assert_array_equal(ik._pinv_times(J, v), want)
+    ik._mu2I = -np.eye(3)
+    with pytest.raises(ZeroDivisionError, match="not positive definite"):
+        ik._pinv_times(np.zeros((3, 7)), np.ones(3))
+
+
 # --------------------------------------------------------------------------- planar float path
 ARM3 = PlanarArm((0.3, 0.25, 0.2), (3.0, 1.5, 1.0), (0.4, 0.5, 0.6), (0.02, 0.01, 0.004),
                  (1.2, 0.7, 0.3), G0)
