@@ -40,15 +40,10 @@ class RedundantIK:
         bit), at about half the per-call cost on these small arrays."""
         a = J.dot(J.T)
         a += self._mu2I
-        dposv = self._dposv
-        if dposv is None:
-            dposv = self._dposv = spd_solver()
-        _, y, info = dposv(a, v)
+        _, y, info = spd_solver()(a, v)      # (not kept on self: the cores stay deep-copyable)
         if info:
             raise not_positive_definite(info)
         return J.T.dot(y)
-
-    _dposv = None       # LAPACK dposv, on first use
 
     def _solved(self, q, xq, J):
         self._key, self._xq, self.last_J = q.tobytes(), xq, J

@@ -624,6 +624,29 @@ def test_ik_pseudo_inverse_is_the_spd_solve_s_bit_for_bit_and_refuses_a_non_spd_
         ik._pinv_times(np.zeros((3, 7)), np.ones(3))
 
 
+def test_panda_cores_stay_deep_copyable_after_ticks():
+    """The runtime's warm-up deep-copies its node (``common.runtime``): the Panda's cores
+    hold nothing that cannot be copied (no LAPACK routine kept on the IK) after running,
+    and a copy's next tick equals the original's bit for bit."""
+    from harness.system import build
+    s = build(config.load(SCENARIOS / "panda_plane.toml"))
+    ps, ss, ms = s.initial_states()
+
+    def tick(cores, k, ps, ss, ms):
+        plant, slave, master = cores
+        mc = master.output(ms, k)
+        ss, tau, fb, _ = slave.step(ss, plant.measure(ps), mc)
+        ps, truth = plant.step(ps, tau)
+        ms, diag = master.step(ms, fb, k)
+        return ps, ss, ms, tau + truth + diag
+
+    cores = (s.plant, s.slave, s.master)
+    for k in range(5):
+        ps, ss, ms, _ = tick(cores, k, ps, ss, ms)
+    twin = copy.deepcopy(cores)
+    assert tick(twin, 5, ps, ss, ms)[3] == tick(cores, 5, ps, ss, ms)[3]
+
+
 # --------------------------------------------------------------------------- planar float path
 ARM3 = PlanarArm((0.3, 0.25, 0.2), (3.0, 1.5, 1.0), (0.4, 0.5, 0.6), (0.02, 0.01, 0.004),
                  (1.2, 0.7, 0.3), G0)
