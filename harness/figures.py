@@ -169,9 +169,12 @@ def _make_all(a: dict, out_dir: str | Path, surface=None, title: str = "") -> li
 
 
 def timing_figure(timing: dict, out_path: str | Path, mode: str = "") -> Path:
-    """Wake-up lateness and compute time per process (histograms, log counts), and the
-    age of each input in ticks.  ``timing`` maps process -> {column: array}."""
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    """Wake-up lateness and compute time per process (histograms, log counts), the age of
+    each input in ticks, and where a tick's time went (the tick account: the mean, and the
+    p99 of each part stacked, of the tick thread's own CPU, queued and unaccounted time;
+    docs/realtime.md).  ``timing``
+    maps process -> {column: array}."""
+    fig, ax = plt.subplots(1, 4, figsize=(17, 3.6))
     for name, a in timing.items():
         if mode == "realtime" and len(a.get("lateness_us", [])):
             v = np.maximum(a["lateness_us"], 0.1)
@@ -190,11 +193,30 @@ def timing_figure(timing: dict, out_path: str | Path, mode: str = "") -> Path:
     ax[1].set_xlabel("us")
     ax[2].set_title("input age (0 = the schedule's message)")
     ax[2].set_xlabel("ticks")
-    for x in ax:
+    parts = (("cpu_us", "own CPU", "tab:blue"), ("queued_us", "queued", "tab:orange"),
+             ("unaccounted_us", "unaccounted (host)", "tab:gray"))
+    names = [n for n, a in timing.items() if all(len(a.get(c, [])) for c, _, _ in parts)]
+    for row, stat in enumerate(("mean", "p99")):
+        left = np.zeros(len(names))
+        for c, label, color in parts:
+            v = np.array([float(np.mean(timing[n][c])) if stat == "mean" else
+                          float(np.percentile(timing[n][c], 99)) for n in names])
+            ax[3].barh([f"{n} {'mean' if stat == 'mean' else 'p99 of each'}" for n in names], v, left=left, color=color,
+                       label=label if row == 0 else None, alpha=1.0 if stat == "mean" else 0.55)
+            left = left + v
+    ax[3].set_title("where a tick's time went")
+    ax[3].set_xlabel("us")
+    for x in ax[:3]:
         x.set_yscale("log")
         x.grid(alpha=0.3, which="both")
         if x.get_legend_handles_labels()[0]:        # (lock-step: no lateness histogram)
             x.legend(fontsize=7)
+    ax[3].grid(alpha=0.3, axis="x")
+    if names:
+        ax[3].legend(fontsize=7)
+    else:
+        ax[3].text(0.5, 0.5, "no tick account in this record", ha="center", va="center",
+                   transform=ax[3].transAxes)
     out_path = Path(out_path)
     _save(fig, out_path)
     return out_path

@@ -233,10 +233,10 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
                 if c is not None and c * 10_000 / n > OVERRUNS_PER_10K:
                     why = ""
                     acct = t.get("tick_account_us") or {}
-                    if key == "overruns" and "overruns_host" in acct:
+                    causes = ("host", "queued", "carried", "own")
+                    if key == "overruns" and all(f"overruns_{x}" in acct for x in causes):
                         # what the kernel's accounting of the tick thread says they owe to
-                        why = ("; by cause: " + ", ".join(f"{acct['overruns_' + c]} {c}" for c in
-                                                         ("host", "queued", "carried", "own"))
+                        why = ("; by cause: " + ", ".join(f"{acct['overruns_' + x]} {x}" for x in causes)
                                + " (docs/realtime.md, Tick account)")
                     reasons["degraded"].append(f"{p}: {c} {key.replace('_', ' ')} in {n} ticks "
                                                f"(> {OVERRUNS_PER_10K} per 10 000){why}")

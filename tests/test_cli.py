@@ -54,3 +54,31 @@ def test_timing_figure_of_a_lockstep_run_raises_no_warning(tmp_path):
         warnings.simplefilter("error")
         figures.timing_figure(t, tmp_path / "timing.png", mode="lockstep")
     assert (tmp_path / "timing.png").exists()
+
+
+def test_timing_figure_stacks_the_tick_account_when_the_record_has_it(tmp_path):
+    """The fourth panel: bars of own CPU + queued + unaccounted per process; the bar of a
+    process ends at the sum of its parts' means (here 300 + 100 + 10 us)."""
+    from harness import figures
+    n = 40
+    t = {"plant": {"compute_us": np.full(n, 20.0), "lateness_us": np.zeros(n), "cpu_us": np.full(n, 300.0),
+                   "queued_us": np.full(n, 100.0), "unaccounted_us": np.full(n, 10.0)}}
+    import matplotlib.pyplot as plt
+    captured = {}
+    orig = plt.Figure.savefig
+
+    def keep(self, *a, **k):
+        captured["fig"] = self
+        return orig(self, *a, **k)
+    plt.Figure.savefig = keep
+    try:
+        figures.timing_figure(t, tmp_path / "timing.png", mode="realtime")
+    finally:
+        plt.Figure.savefig = orig
+    ax = captured["fig"].axes[3]
+    ends = sorted(round(p.get_x() + p.get_width(), 6) for p in ax.patches)
+    assert ends[-2:] == [410.0, 410.0] and ax.get_title() == "where a tick's time went"
+    # a record without the columns (older runs, lock-step before the account): a note, no bars
+    t2 = {"plant": {"compute_us": np.full(n, 20.0), "lateness_us": np.zeros(n)}}
+    figures.timing_figure(t2, tmp_path / "t2.png", mode="lockstep")
+    assert (tmp_path / "t2.png").exists()
