@@ -87,12 +87,15 @@ class _TickAccount:
     this machine).  The rest of a tick's span (from its deadline, or from the end of the
     previous tick when that was later, to the end of its record row) is *unaccounted*: the
     vCPU itself was not running (steal) or the timer fired late.  Two syscalls a tick.
-    Without the schedstat file (not Linux, no CONFIG_SCHED_INFO) every figure is NaN."""
+    Without the schedstat file (not Linux, no CONFIG_SCHED_INFO), or off (``enabled``
+    False), every figure is NaN and the summary has no account."""
 
     __slots__ = ("fd", "cpu", "delay", "end")
 
-    def __init__(self):
+    def __init__(self, enabled: bool = True):
         try:
+            if not enabled:             # TELEOP_TICK_ACCOUNT=0: A/B measurements only
+                raise OSError("off")
             self.fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
             self.delay = int(os.pread(self.fd, 64, 0).split()[1])
         except (OSError, ValueError, IndexError):
@@ -858,7 +861,8 @@ class ProcessRunner:
         behind = False
         stall_ns = self.host_stall_ns
         self._steal_sample()
-        acct = _TickAccount()        # opened on the tick thread: /proc/thread-self is this thread
+        # opened on the tick thread: /proc/thread-self is this thread
+        acct = _TickAccount(os.environ.get("TELEOP_TICK_ACCOUNT", "1") != "0")
         acct_take = acct.take
         cpu0 = None
         try:

@@ -383,3 +383,14 @@ def test_time_a_higher_priority_thread_holds_the_cpu_is_counted_as_queued():
     v = json.loads(r.stdout)
     assert v["cpu_us"] >= 5000 and v["cpu_us"] < v["hog_us"], v
     assert v["queued_us"] >= 0.9 * v["hog_us"], v
+
+
+def test_a_tick_account_that_is_off_gives_nan_and_no_summary():
+    import math
+    import numpy as np
+    a = runtime._TickAccount(enabled=False)
+    assert all(math.isnan(v) for v in a.take(0, 10))
+    a.close()
+    nan = np.full(3, np.nan)
+    cols = {"cpu_us": nan, "queued_us": nan, "unaccounted_us": nan}
+    assert runtime._account(cols, np.zeros(3), np.zeros(3), np.zeros(3), 1000.0, True) is None
