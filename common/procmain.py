@@ -50,6 +50,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="real time: what a stall of the whole host does (all three processes late "
                         "together): pause = emulated time pauses for it (an event, the run goes on); "
                         "fail = the run ends with verdict host_stall (docs/realtime.md)")
+    p.add_argument("--tick-account", action="store_true",
+                   help="record where each tick's time went (own CPU, queued, unaccounted) and the "
+                        "overruns by cause (docs/realtime.md, Tick account); off by default: its two "
+                        "syscalls a tick measurably lowered the fresh-input rates on a 2-vCPU VM")
 
 
 def parse(name: str, argv=None):
@@ -184,7 +188,8 @@ def main(node_class, argv=None) -> int:
         node = node_class(sc)
         runner = ProcessRunner(node, sc, args.run_id, out, args.mode, bus, args.peer_timeout,
                                args.join_timeout, log=log, sched=sched, viewer=args.viewer,
-                               rerun=not args.no_rerun, link_buses=link_buses, host_stall=args.host_stall)
+                               rerun=not args.no_rerun, link_buses=link_buses, host_stall=args.host_stall,
+                               tick_account=args.tick_account)
         log(f"{name}: pid {os.getpid()}, run {args.run_id}, {args.mode}, listening on {eps[name]}")
         summary = runner.run()
         t = summary["timing"]

@@ -94,7 +94,7 @@ class _TickAccount:
 
     def __init__(self, enabled: bool = True):
         try:
-            if not enabled:             # TELEOP_TICK_ACCOUNT=0: A/B measurements only
+            if not enabled:             # off: --tick-account not given
                 raise OSError("off")
             self.fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
             self.delay = int(os.pread(self.fd, 64, 0).split()[1])
@@ -426,11 +426,13 @@ class ProcessRunner:
                  peer_timeout_s: float = 30.0, join_timeout_s: float = 60.0,
                  phase: float | None = None, log=print, sched: dict | None = None,
                  link_buses: dict | None = None, viewer: str | None = None, rerun: bool = True,
-                 host_stall: str = "pause", host_stall_ms: float = HOST_STALL_MS):
+                 host_stall: str = "pause", host_stall_ms: float = HOST_STALL_MS,
+                 tick_account: bool = False):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.node, self.sc, self.run_id, self.dir = node, sc, run_id, Path(run_dir)
         self.mode, self.bus, self.log = mode, bus, log
+        self.tick_account = bool(tick_account)    # _TickAccount on (--tick-account)
         self.peer_timeout_s, self.join_timeout_s = peer_timeout_s, join_timeout_s
         self.period_ns = int(round(sc.run.period_s * 1e9))
         # the slave runs half a period after plant and master, so that in real time the
@@ -861,8 +863,7 @@ class ProcessRunner:
         behind = False
         stall_ns = self.host_stall_ns
         self._steal_sample()
-        # opened on the tick thread: /proc/thread-self is this thread
-        acct = _TickAccount(os.environ.get("TELEOP_TICK_ACCOUNT", "1") != "0")
+        acct = _TickAccount(self.tick_account)   # on the tick thread: /proc/thread-self is this one
         acct_take = acct.take
         cpu0 = None
         try:

@@ -44,6 +44,8 @@ def _cmd(name, args, run_id, out, peer_timeout, join_timeout, can_url=None):
     c += ["--rt", getattr(args, "rt", "auto"), "--host-stall", getattr(args, "host_stall", "pause")]
     if args.sched_fifo:
         c += ["--sched-fifo", str(args.sched_fifo)]
+    if getattr(args, "tick_account", False):
+        c += ["--tick-account"]
     if getattr(args, "secure", None):
         c += ["--secure", args.secure]
     jio = getattr(args, "joint_io_resolved", "zenoh")

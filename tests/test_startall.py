@@ -18,6 +18,7 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common import config
@@ -219,13 +220,18 @@ def _compare(a, b):
 
 def test_start_lockstep_success(start, tmp_path_factory):
     ref, ref_metrics = _reference(tmp_path_factory)
-    s = start("--ticks", str(TICKS))
+    s = start("--ticks", str(TICKS), "--tick-account")
     rc = s.wait()
     assert rc == 0, f"start exited {rc}\nstdout:\n{s.stdout()}\nstderr:\n{s.stderr()}\n{s.logs()}"
     d = s.out
     for n in NAMES:
         assert (d / f"{n}.log").is_file()
         assert f"{n}: done" in (d / f"{n}.log").read_text()
+        # --tick-account reaches every process: finite CPU figures, an account in the summary
+        t = to_arrays(read_table(d / f"timing_{n}.arrows")[0])
+        assert np.all(np.isfinite(t["cpu_us"])) and np.all(t["cpu_us"] >= 0), n
+        acct = json.loads((d / f"meta_{n}.json").read_text())["timing"]["tick_account_us"]
+        assert acct["cpu"]["p50"] > 0 and "overruns_host" not in acct      # lock-step: no overruns
     merged, complete = read_table(d / "record.arrows")
     assert complete and list(to_arrays(merged)["tick"]) == list(range(TICKS))
     m = json.loads((d / "metrics.json").read_text())
@@ -338,6 +344,8 @@ def test_start_except_slave_prints_its_command(start, tmp_path_factory):
     r = _compare(ref, s.out)
     assert r.returncode == 0, r.stdout + r.stderr
     _assert_no_children_left(s, [slave.pid])
+    # without --tick-account (the default): NaN columns and no account
+    assert json.loads((s.out / "meta_plant.json").read_text())["timing"]["tick_account_us"] is None
 
 
 # --------------------------------------------------------------------------- survivors' wait
