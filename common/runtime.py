@@ -124,6 +124,10 @@ class _TickAccount:
             self.fd = None
 
 
+#: the causes of an overrun, in the order ``_account`` tries them (its docstring)
+OVERRUN_CAUSES = ("host", "queued", "carried", "own")
+
+
 def _account(a: dict, late, wait, comp, period_us: float, realtime: bool) -> dict | None:
     """Percentiles of the ticks' own CPU, queued and unaccounted time (``_TickAccount``), and
     the overruns by cause, each the first of these that holds:
@@ -864,7 +868,7 @@ class ProcessRunner:
         stall_ns = self.host_stall_ns
         self._steal_sample()
         acct = _TickAccount(self.tick_account)   # on the tick thread: /proc/thread-self is this one
-        acct_take = acct.take
+        acct_take = acct.take if self.tick_account else None    # off: no call on the tick path
         cpu0 = None
         try:
             if not realtime:
@@ -936,7 +940,10 @@ class ProcessRunner:
                     t2 = pc()           # CLOCK_MONOTONIC, as the timer's deadlines
                     # where the tick's span went (from its deadline; in lock-step from its
                     # inputs, as the wait for them is not the tick's): own CPU, queued, the rest
-                    cpu_us, q_us, u_us = acct_take(timer.epoch_ns + k * per if realtime else t1, t2)
+                    if acct_take is not None:
+                        cpu_us, q_us, u_us = acct_take(timer.epoch_ns + k * per if realtime else t1, t2)
+                    else:
+                        cpu_us = q_us = u_us = _NAN
                     # one timing row per record row, on the record's tick (the plant's and the
                     # master's process tick k writes record row k-1; their tick 0 only publishes)
                     trow = [row[0], row[1], late / 1e3, (t1 - t0) / 1e3, (t2 - t1) / 1e3, float(skip),
@@ -946,7 +953,7 @@ class ProcessRunner:
                     for link, inp in in_pairs:
                         trow.append(inp.used_latency_us if link in ages else _NAN)
                     trec_append(trow)
-                else:
+                elif acct_take is not None:
                     acct_take(timer.epoch_ns + k * per if realtime else t1, pc())
                 if late > worst_late:
                     worst_late = late

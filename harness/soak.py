@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.runtime import OVERRUN_CAUSES
+
 from . import bench
 
 DEFAULT_SCENARIO = bench.DEFAULT_SCENARIO
@@ -78,10 +80,6 @@ class SoakConfig:
 
 
 # =========================================================================== reading a run
-
-
-#: the causes of an overrun, in the order they are tried (common.runtime._account)
-OVERRUN_CAUSES = ("host", "queued", "carried", "own")
 
 
 def _num(v):

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from common.nodes import NAMES
+from common.runtime import OVERRUN_CAUSES
 
 FRESH_MIN = 0.99
 AFTER_STALL_S = 0.12     # a transient watchdog this soon after a host stall is the stall's
@@ -233,7 +234,7 @@ def decide(*, events: list[dict], metas: dict, mode: str, partial: bool, partial
                 if c is not None and c * 10_000 / n > OVERRUNS_PER_10K:
                     why = ""
                     acct = t.get("tick_account_us") or {}
-                    causes = ("host", "queued", "carried", "own")
+                    causes = OVERRUN_CAUSES
                     if key == "overruns" and all(f"overruns_{x}" in acct for x in causes):
                         # what the kernel's accounting of the tick thread says they owe to
                         why = ("; by cause: " + ", ".join(f"{acct['overruns_' + x]} {x}" for x in causes)

@@ -25,10 +25,14 @@ CODE = ("import json, os, sys; from common import rtclock\n"
         "    print(json.dumps({'error': str(e)}))\n")
 
 
+# run a command as the nobody user, without capabilities
+NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all"]
+
+
 def _run(mode, as_nobody=False):
     cmd = [sys.executable, "-c", CODE, mode]
     if as_nobody:
-        cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all"] + cmd
+        cmd = NOBODY + cmd
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert r.returncode == 0, r.stderr
@@ -43,8 +47,7 @@ root_only = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"),
 def _nobody_probe() -> str | None:
     """Why the `nobody` user cannot run this checkout's Python (None when it can): a checkout
     under a directory private to root (e.g. one `mktemp -d` made) is out of its reach."""
-    r = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all",
-                        sys.executable, "-c", "import common.rtclock"], cwd="/", capture_output=True,
+    r = subprocess.run(NOBODY + [sys.executable, "-c", "import common.rtclock"], cwd="/", capture_output=True,
                        text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
     if r.returncode == 0:
         return None
@@ -98,8 +101,7 @@ def test_process_cli_require_exits_2_naming_the_cause(nobody):
 
 
 def _require_in(tmp_path, out):
-    r = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all",
-                        sys.executable, "-m", "slave_proc", "--run-id", "rtreq", "--out", str(out),
+    r = subprocess.run(NOBODY + [sys.executable, "-m", "slave_proc", "--run-id", "rtreq", "--out", str(out),
                         "--mode", "realtime", "--rt", "require", "--join-timeout", "1"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(ROOT), "HOME": str(tmp_path)})
